@@ -1,0 +1,240 @@
+"""Results of sweeps: an SQLite database with one row per trial, written as trials finish, and the paper's tables.
+
+Rows are keyed by (sweep, cell, method, trial), so a sweep that is interrupted and started again skips what is
+done and loses nothing (each batch is committed in one transaction).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+import time
+from collections import defaultdict
+from pathlib import Path
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS trials (
+    sweep TEXT NOT NULL,
+    cell TEXT NOT NULL,
+    method TEXT NOT NULL,
+    trial INTEGER NOT NULL,
+    seed INTEGER NOT NULL,
+    bin TEXT NOT NULL,
+    objects INTEGER NOT NULL,
+    arrangement TEXT NOT NULL,
+    motion TEXT NOT NULL,
+    speed TEXT NOT NULL,
+    success INTEGER NOT NULL,
+    total_time REAL,
+    collision INTEGER NOT NULL,
+    failure TEXT NOT NULL,
+    picked_object INTEGER,
+    unstable INTEGER NOT NULL DEFAULT 0,
+    backend TEXT NOT NULL,
+    device TEXT NOT NULL,
+    finished_at REAL NOT NULL,
+    PRIMARY KEY (sweep, cell, method, trial)
+);
+CREATE TABLE IF NOT EXISTS runs (
+    sweep TEXT NOT NULL,
+    started_at REAL NOT NULL,
+    finished_at REAL,
+    wall_s REAL,
+    trials_run INTEGER,
+    backend TEXT,
+    device TEXT,
+    batch INTEGER,
+    peak_memory_mb REAL,
+    note TEXT
+);
+"""
+
+FIELDS = ("sweep", "cell", "method", "trial", "seed", "bin", "objects", "arrangement", "motion", "speed",
+          "success", "total_time", "collision", "failure", "picked_object", "unstable", "backend", "device",
+          "finished_at")
+
+
+class ResultStore:
+    """Append-only trial store. Use as a context manager or call close()."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.db = sqlite3.connect(str(self.path), timeout=30)
+        self.db.executescript(SCHEMA)
+        self.db.commit()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        self.db.close()
+
+    def done(self, sweep: str) -> set[tuple[str, str, int]]:
+        cur = self.db.execute("SELECT cell, method, trial FROM trials WHERE sweep = ?", (sweep,))
+        return {(c, m, int(t)) for c, m, t in cur}
+
+    def add(self, rows: list[dict]) -> None:
+        """Insert finished trials in one transaction (a re-run of a done trial is ignored)."""
+        now = time.time()
+        vals = []
+        for r in rows:
+            r = {**r, "finished_at": r.get("finished_at", now)}
+            vals.append(tuple(r.get(f) for f in FIELDS))
+        with self.db:
+            self.db.executemany(
+                f"INSERT OR IGNORE INTO trials ({', '.join(FIELDS)}) VALUES ({', '.join('?' * len(FIELDS))})", vals)
+
+    def log_run(self, sweep: str, started_at: float, trials_run: int, backend: str, device: str, batch: int,
+                peak_memory_mb: float | None, note: str = "") -> None:
+        end = time.time()
+        with self.db:
+            self.db.execute("INSERT INTO runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                            (sweep, started_at, end, end - started_at, trials_run, backend, device, batch,
+                             peak_memory_mb, note))
+
+    def rows(self, sweep: str | None = None) -> list[dict]:
+        q = f"SELECT {', '.join(FIELDS)} FROM trials" + (" WHERE sweep = ?" if sweep else "") + \
+            " ORDER BY sweep, cell, method, trial"
+        cur = self.db.execute(q, (sweep,) if sweep else ())
+        return [dict(zip(FIELDS, r)) for r in cur]
+
+    def runs(self) -> list[dict]:
+        cur = self.db.execute("SELECT * FROM runs ORDER BY started_at")
+        names = [d[0] for d in cur.description]
+        return [dict(zip(names, r)) for r in cur]
+
+    def sweeps(self) -> list[str]:
+        return [r[0] for r in self.db.execute("SELECT DISTINCT sweep FROM trials ORDER BY sweep")]
+
+
+# ----------------------------------------------------------------------------------------- tables
+
+
+def summarize(rows: list[dict]) -> dict:
+    """SR (%), TT mean and std over successful trials (s), CR (%) and n of a group of trials."""
+    n = len(rows)
+    succ = [r for r in rows if r["success"]]
+    tt = [r["total_time"] for r in succ if r["total_time"] is not None]
+    mean = sum(tt) / len(tt) if tt else math.nan
+    std = math.sqrt(sum((t - mean) ** 2 for t in tt) / len(tt)) if tt else math.nan
+    return {"n": n, "sr": 100.0 * len(succ) / n if n else math.nan, "tt_mean": mean, "tt_std": std,
+            "cr": 100.0 * sum(r["collision"] for r in rows) / n if n else math.nan}
+
+
+def _fmt(s: dict) -> list[str]:
+    tt = "-" if math.isnan(s["tt_mean"]) else f"{s['tt_mean']:.1f} ± {s['tt_std']:.1f}"
+    return [f"{s['sr']:.0f}%", tt, f"{s['cr']:.0f}%"]
+
+
+SCENE_NAMES = {"dynamic_to_static": "Dynamic-to-static", "constant": "Fully dynamic",
+               "disturbed": "Disturbed static", "varying": "Fully dynamic (varying)", "static": "Static"}
+METHOD_NAMES = {"dbpf": "Ours-Full", "dbpf-no-vm": "Ours-no-VM", "dbpf-no-rs": "Ours-no-RS",
+                "dbpf-no-do": "Ours-no-DO", "dbpf-no-tam": "Ours-no-TAM", "spa": "SPA", "pbvs": "PBVS",
+                "lsppa": "LSPPA"}
+SPEED_NAMES = {0.06: "Slow", 0.08: "Middle", 0.1: "Fast"}
+
+
+def _cell(r):
+    return json.loads(r["cell"])
+
+
+def table_markdown(rows: list[dict], title: str = "") -> str:
+    """Markdown table in the layout of the paper's table that matches the rows' sweep.
+
+    Table I layout when one cell and several methods; Table II when the columns are object counts and rows
+    scenes x methods; Table III when the columns are bins and rows arrangement x speed; else one row per
+    (cell, method).
+    """
+    if not rows:
+        return f"### {title}\n\n(no trials)\n"
+    cells = {r["cell"] for r in rows}
+    groups = defaultdict(list)
+    for r in rows:
+        groups[(r["cell"], r["method"])].append(r)
+    objs = sorted({r["objects"] for r in rows})
+    bins = sorted({r["bin"] for r in rows}, key=lambda b: ["small", "middle", "large"].index(b)
+                  if b in ("small", "middle", "large") else 9)
+    out = [f"### {title}", ""] if title else []
+    if len(cells) == 1:
+        out += ["| Method | SR | TT (s) | CR | n |", "| --- | --- | --- | --- | --- |"]
+        order = sorted({r["method"] for r in rows}, key=lambda m: list(METHOD_NAMES).index(m))
+        for m in order:
+            s = summarize(groups[(next(iter(cells)), m)])
+            out.append("| " + " | ".join([METHOD_NAMES.get(m, m)] + _fmt(s) + [str(s["n"])]) + " |")
+    elif len(bins) > 1:
+        head = "| Arrangement | Speed | " + " | ".join(f"{b} SR | {b} TT (s) | {b} CR" for b in bins) + " |"
+        out += [head, "|" + " --- |" * (2 + 3 * len(bins))]
+        keys = sorted({(_cell(r)["arrangement"], json.dumps(_cell(r)["speed"]), r["method"]) for r in rows})
+        for arr, sp, m in keys:
+            spv = json.loads(sp)
+            spn = "Varying" if isinstance(spv, list) else SPEED_NAMES.get(round(spv, 2), f"{spv:.2f} m/s")
+            vals = []
+            for b in bins:
+                sel = [r for r in rows if r["bin"] == b and _cell(r)["arrangement"] == arr
+                       and json.dumps(_cell(r)["speed"]) == sp and r["method"] == m]
+                vals += _fmt(summarize(sel)) if sel else ["-"] * 3
+            name = arr.capitalize() + ("" if m == "dbpf" else f" ({METHOD_NAMES.get(m, m)})")
+            out.append(f"| {name} | {spn} | " + " | ".join(vals) + " |")
+    else:
+        head = "| Scene | Method | " + " | ".join(f"{o} obj SR | {o} obj TT (s) | {o} obj CR" for o in objs) + " |"
+        out += [head, "|" + " --- |" * (2 + 3 * len(objs))]
+        motions = sorted({r["motion"] for r in rows}, key=lambda m: list(SCENE_NAMES).index(m))
+        methods = sorted({r["method"] for r in rows}, key=lambda m: list(METHOD_NAMES).index(m))
+        for mo in motions:
+            for m in methods:
+                vals = []
+                for o in objs:
+                    sel = [r for r in rows if r["motion"] == mo and r["method"] == m and r["objects"] == o]
+                    vals += _fmt(summarize(sel)) if sel else ["-"] * 3
+                out.append(f"| {SCENE_NAMES.get(mo, mo)} | {METHOD_NAMES.get(m, m)} | " + " | ".join(vals) + " |")
+    n = len(rows)
+    per_cell = sorted({len(v) for v in groups.values()})
+    out += ["", f"{n} trials; {'/'.join(map(str, per_cell))} a cell. TT over successful trials."]
+    return "\n".join(out) + "\n"
+
+
+def failure_counts(rows: list[dict]) -> dict[str, int]:
+    c = defaultdict(int)
+    for r in rows:
+        if not r["success"]:
+            c[r["failure"]] += 1
+    return dict(sorted(c.items(), key=lambda kv: -kv[1]))
+
+
+def box_plots(rows: list[dict], path: str | Path) -> None:
+    """Fig. 4 style: success rate per (scene, method) and box plots of total time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = defaultdict(list)
+    for r in rows:
+        tag = {"constant": "FD", "disturbed": "DS", "dynamic_to_static": "D2S", "varying": "FDv",
+               "static": "S"}.get(r["motion"], r["motion"])
+        groups[f"{METHOD_NAMES.get(r['method'], r['method'])}_{tag}"].append(r)
+    names = sorted(groups)
+    # success rate per cell of each group (the spread over cells gives the box)
+    sr = []
+    for n in names:
+        by_cell = defaultdict(list)
+        for r in groups[n]:
+            by_cell[r["cell"]].append(r["success"])
+        sr.append([100.0 * sum(v) / len(v) for v in by_cell.values()])
+    tt = [[r["total_time"] for r in groups[n] if r["success"] and r["total_time"] is not None] or [math.nan]
+          for n in names]
+    fig, ax = plt.subplots(1, 2, figsize=(max(8, 1.2 * len(names)), 4))
+    ax[0].boxplot(sr, tick_labels=names)
+    ax[0].set_ylabel("success rate per cell (%)")
+    ax[1].boxplot(tt, tick_labels=names)
+    ax[1].set_ylabel("total time of successful picks (s)")
+    for a in ax:
+        a.tick_params(axis="x", rotation=45)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

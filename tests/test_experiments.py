@@ -1,0 +1,78 @@
+"""Sweep configs, the results store (resume) and the report tables, against hand-computed values."""
+
+import json
+import math
+
+import pytest
+
+from dbpf_jax.experiments import builtin_configs, load_config, parse_config
+from dbpf_jax.results import ResultStore, summarize, table_markdown
+
+
+def test_builtin_configs_are_the_papers_grids():
+    t1, t2, t3 = (load_config(n) for n in ("table1", "table2", "table3"))
+    assert len(t1.cells) == 1 and len(t1.methods) == 5 and t1.trials == 100
+    assert t1.cells[0].bin_size == (0.41, 0.30, 0.15) and t1.cells[0].objects == 11 and t1.cells[0].speed == 0.08
+    assert len(t2.cells) == 9 and {c.objects for c in t2.cells} == {1, 5, 11}
+    assert len(t3.cells) == 24  # 2 arrangements x (3 constant speeds + varying) x 3 bins
+    assert sum(c.motion == "varying" and c.speed == (0.06, 0.10) for c in t3.cells) == 6
+    assert set(builtin_configs()) >= {"table1", "table2", "table3"}
+
+
+@pytest.mark.parametrize("data, field", [
+    ({"scenario": {"bin": "huge"}}, "scenario.bin"),
+    ({"scenario": {"bin": [0.3, 0.2]}}, "scenario.bin"),
+    ({"scenario": {"objects": 0}}, "scenario.objects"),
+    ({"scenario": {"arrangement": "messy"}}, "scenario.arrangement"),
+    ({"scenario": {"motion": "teleport"}}, "scenario.motion"),
+    ({"scenario": {"motion": "varying", "speed": 0.06}}, "scenario.speed"),
+    ({"scenario": {"speed": -1.0}}, "scenario.speed"),
+    ({"scenario": {"colour": "red"}}, "scenario.colour"),
+    ({"method": {"name": "magic"}}, "method.name"),
+    ({"run": {"trials": 0}}, "run.trials"),
+    ({"run": {"seed": -3}}, "run.seed"),
+])
+def test_bad_values_name_the_field(data, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        parse_config(data)
+
+
+def test_lists_make_a_product_and_seeds_pair_methods():
+    cfg = parse_config({"scenario": {"bin": ["small", [0.5, 0.4, 0.2]], "objects": [1, 5], "speed": [0.06, 0.1]},
+                        "method": {"name": ["dbpf", "dbpf-no-vm"]}, "run": {"trials": 3, "seed": 9}})
+    assert len(cfg.cells) == 8 and cfg.n_trials == 48
+    c = cfg.cells[0]
+    assert cfg.trial_seed(c, "dbpf", 1) == cfg.trial_seed(c, "dbpf-no-vm", 1)
+    assert cfg.trial_seed(c, "dbpf", 1) != cfg.trial_seed(c, "dbpf", 2)
+
+
+def _row(cell, method, trial, success, tt, collision):
+    c = json.loads(cell.key)
+    return dict(sweep="t", cell=cell.key, method=method, trial=trial, seed=trial, bin=str(c["bin"]),
+                objects=c["objects"], arrangement=c["arrangement"], motion=c["motion"], speed=json.dumps(c["speed"]),
+                success=int(success), total_time=tt, collision=int(collision), failure="" if success else "timeout",
+                picked_object=0, unstable=0, backend="cpu", device="cpu")
+
+
+def test_store_resumes_without_duplicates(tmp_path):
+    cfg = parse_config({"run": {"trials": 4}})
+    cell = cfg.cells[0]
+    db = tmp_path / "r.sqlite"
+    with ResultStore(db) as s:
+        s.add([_row(cell, "dbpf", 0, True, 5.0, False), _row(cell, "dbpf", 1, False, None, True)])
+    with ResultStore(db) as s:  # a second process after an interruption
+        assert s.done("t") == {(cell.key, "dbpf", 0), (cell.key, "dbpf", 1)}
+        s.add([_row(cell, "dbpf", 1, True, 1.0, False), _row(cell, "dbpf", 2, True, 7.0, False)])
+        rows = s.rows("t")
+    assert len(rows) == 3
+    assert rows[1]["success"] == 0  # the first write of trial 1 is kept
+
+
+def test_summary_and_table_match_hand_computation():
+    cell = parse_config({}).cells[0]
+    rows = [_row(cell, "dbpf", 0, True, 4.0, False), _row(cell, "dbpf", 1, True, 6.0, False),
+            _row(cell, "dbpf", 2, False, None, True), _row(cell, "dbpf", 3, False, None, False)]
+    s = summarize(rows)
+    assert s["sr"] == 50.0 and s["cr"] == 25.0 and s["tt_mean"] == 5.0 and math.isclose(s["tt_std"], 1.0)
+    md = table_markdown(rows, "Table I")
+    assert "| Ours-Full | 50% | 5.0 ± 1.0 | 25% | 4 |" in md
