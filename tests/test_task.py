@@ -1,0 +1,77 @@
+"""Resight policy (Alg. 1) in closed-form cases, and the task model's mode sequence on scripted inputs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dbpf_jax.poses import suction_pose
+from dbpf_jax.task import (Ablation, Mode, Perception, TaskConfig, TaskInputs, init_task, resight,
+                           scaled_n_min, task_step)
+
+CFG = TaskConfig(n_min=100)
+S_OPT = suction_pose(jnp.array([0.5, 0.0, 0.1]), jnp.array([0.0, 0.0, 1.0]))
+R = jnp.array([0.02, 0.0, 0.0])
+
+
+def perc(n=500, m=0.6, s=S_OPT, found=True, fresh=True):
+    return Perception(fresh=jnp.asarray(fresh), found=jnp.asarray(found), s_opt=s,
+                      n_points=jnp.asarray(n, jnp.int32), m_tam=jnp.asarray(m))
+
+
+def test_resight_tracks_a_good_view():
+    track, s = resight(CFG, perc(), S_OPT, jnp.asarray(True), R)
+    assert bool(track)
+    np.testing.assert_allclose(s[:3, 3], S_OPT[:3, 3] + R, atol=1e-7)
+
+
+def test_resight_surpasses_each_poor_observation():
+    prev = S_OPT.at[:3, 3].add(jnp.array([0.01, 0.0, 0.0]))
+    far = S_OPT.at[:3, 3].add(jnp.array([0.0, 0.2, 0.0]))
+    cases = [perc(n=50), perc(m=0.1), perc(s=far)]  # occlusion, oblique view, FOV jump
+    for p in cases:
+        track, s = resight(CFG, p, prev, jnp.asarray(True), R)
+        assert not bool(track)
+        np.testing.assert_allclose(s[:3, 3], prev[:3, 3] + 1.3 * R + R, atol=1e-6)
+
+
+def test_scaled_n_min():
+    assert scaled_n_min(640, 480) == 1024
+    assert scaled_n_min(160, 120) == 64
+
+
+def _inputs(t, T_tool, force=0.0, attached=False, bin_x=0.0, p=None):
+    T_bin = jnp.eye(4).at[0, 3].set(bin_x)
+    return TaskInputs(t=jnp.asarray(t), dt=jnp.asarray(0.02), T_tool=T_tool, force=jnp.asarray(force),
+                      attached=jnp.asarray(attached), bin_seen=jnp.asarray(True), T_bin=T_bin,
+                      r=jnp.zeros(3), v_bin=jnp.array([0.06, 0.0, 0.0]),
+                      perception=p if p is not None else perc(fresh=False))
+
+
+def test_mode_sequence_wait_to_done():
+    step = jax.jit(lambda s, u: task_step(CFG, Ablation.for_method("dbpf"), s, u))
+    st = init_task()
+    far = jnp.eye(4).at[:3, 3].set(jnp.array([0.3, 0.3, 0.6]))
+    st, out = step(st, _inputs(0.0, far))
+    assert int(st.mode) == Mode.OBSERVE
+    st, out = step(st, _inputs(0.02, far, p=perc()))
+    assert int(st.mode) == Mode.TRACK
+    np.testing.assert_allclose(out.T_target[:3, 3], S_OPT[:3, 3] - 0.10 * S_OPT[:3, 2], atol=1e-6)
+    st, out = step(st, _inputs(0.04, out.T_target))  # tool at the hover pose -> approach
+    assert int(st.mode) == Mode.APPROACH
+    np.testing.assert_allclose(out.v_ref, [0.06, 0.0, -0.05], atol=1e-6)  # v_bin + alpha_v N_z (Eq. 10)
+    st, out = step(st, _inputs(0.06, S_OPT, force=3.0))
+    assert int(st.mode) == Mode.PICK and bool(out.vacuum)
+    lifted = S_OPT.at[2, 3].add(0.25)
+    st, out = step(st, _inputs(0.08, lifted, attached=True))
+    assert int(st.mode) == Mode.DONE
+
+
+def test_no_resight_always_tracks_and_waits_outside_region():
+    st = init_task()
+    far = jnp.eye(4)
+    st, _ = task_step(CFG, Ablation.for_method("dbpf"), st, _inputs(0.0, far, bin_x=1.0))
+    assert int(st.mode) == Mode.WAIT  # bin not yet in the picking region
+    st, _ = task_step(CFG, Ablation.for_method("dbpf"), st, _inputs(0.0, far))
+    st_rs, _ = task_step(CFG, Ablation.for_method("dbpf"), st, _inputs(0.02, far, p=perc(n=10)))
+    st_nors, _ = task_step(CFG, Ablation.for_method("dbpf-no-rs"), st, _inputs(0.02, far, p=perc(n=10)))
+    assert int(st_rs.mode) == Mode.SURPASS and int(st_nors.mode) == Mode.TRACK
