@@ -35,8 +35,13 @@ Q_HOME = (0.0, -0.785398, 0.0, -2.35619, 0.0, 1.5707, 0.785398)
 
 
 def description_dir() -> Path:
-    """Folder ``panda_description`` of the installed ``example-robot-data`` distribution."""
+    """Folder ``panda_description`` of the installed ``example-robot-data`` distribution (or the folder named by
+    the environment variable DBPF_PANDA_DESCRIPTION, for machines where the package cannot be installed)."""
     import importlib.metadata
+    import os
+
+    if os.environ.get("DBPF_PANDA_DESCRIPTION"):
+        return Path(os.environ["DBPF_PANDA_DESCRIPTION"])
 
     dist = importlib.metadata.distribution("example-robot-data")
     for f in dist.files or []:
