@@ -1,0 +1,100 @@
+"""The sweep driver: cells x methods x trials, batched, resumable, with a progress bar.
+
+Trials already in the database are skipped; each finished batch is written in one transaction, so an
+interrupted sweep (Ctrl-C, a lost machine) resumes where it stopped and loses at most the batch in flight.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import resource
+import time
+from collections.abc import Callable, Sequence
+
+from dbpf_jax.experiments import Cell, SweepConfig
+from dbpf_jax.results import ResultStore
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialResult:
+    success: bool
+    total_time: float | None
+    collision: bool
+    failure: str  # "" on success, else e.g. "timeout", "collision", "unstable", "seal"
+    picked_object: int | None
+    unstable: bool = False
+
+
+# run_batch(cell, method, seeds) -> one TrialResult per seed
+BatchRunner = Callable[[Cell, str, Sequence[int]], list[TrialResult]]
+
+
+def peak_host_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def peak_device_memory_mb() -> float | None:
+    try:
+        import jax
+
+        stats = [d.memory_stats() for d in jax.local_devices()]
+        peaks = [s.get("peak_bytes_in_use") for s in stats if s]
+        return sum(peaks) / 2**20 if peaks else None
+    except Exception:  # noqa: BLE001  (CPU devices have no memory stats)
+        return None
+
+
+def pending(cfg: SweepConfig, done: set) -> list[tuple[Cell, str, int]]:
+    return [(c, m, t) for c in cfg.cells for m in cfg.methods for t in range(cfg.trials)
+            if (c.key, m, t) not in done]
+
+
+def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, backend: str, device: str,
+              progress: bool = True, max_trials: int | None = None) -> dict:
+    """Run every trial of `cfg` not yet in `db`, `batch` episodes at a time (one (cell, method) per batch).
+
+    Returns:
+        {"ran": trials run now, "skipped": already done, "wall_s": seconds, "peak_host_mb", "peak_device_mb"}
+    """
+    from tqdm import tqdm
+
+    t0 = time.time()
+    with ResultStore(db) as store:
+        done = store.done(cfg.name)
+        todo = pending(cfg, done)
+        if max_trials is not None:
+            todo = todo[:max_trials]
+        bar = tqdm(total=cfg.n_trials, initial=cfg.n_trials - len(pending(cfg, done)), unit="trial",
+                   desc=cfg.name, disable=not progress, dynamic_ncols=True)
+        groups: dict[tuple[str, str], list[tuple[Cell, str, int]]] = {}
+        for c, m, t in todo:
+            groups.setdefault((c.key, m), []).append((c, m, t))
+        ran = 0
+        try:
+            for items in groups.values():
+                for i in range(0, len(items), batch):
+                    chunk = items[i:i + batch]
+                    cell, method = chunk[0][0], chunk[0][1]
+                    seeds = [cfg.trial_seed(cell, method, t) for _, _, t in chunk]
+                    results = run_batch(cell, method, seeds)
+                    rows = []
+                    for (c, m, t), s, r in zip(chunk, seeds, results):
+                        rows.append(dict(sweep=cfg.name, cell=c.key, method=m, trial=t, seed=s,
+                                         bin=c.bin if isinstance(c.bin, str) else json.dumps(list(c.bin)),
+                                         objects=c.objects, arrangement=c.arrangement, motion=c.motion,
+                                         speed=json.dumps(c.speed), success=int(r.success),
+                                         total_time=r.total_time, collision=int(r.collision), failure=r.failure,
+                                         picked_object=r.picked_object, unstable=int(r.unstable),
+                                         backend=backend, device=device))
+                    store.add(rows)
+                    ran += len(rows)
+                    bar.update(len(rows))
+        finally:
+            bar.close()
+            peak_dev = peak_device_memory_mb()
+            store.log_run(cfg.name, t0, ran, backend, device, batch, peak_dev or peak_host_memory_mb(),
+                          note=f"pid {os.getpid()}")
+    return {"ran": ran, "skipped": len(done), "wall_s": time.time() - t0, "peak_host_mb": peak_host_memory_mb(),
+            "peak_device_mb": peak_device_memory_mb()}

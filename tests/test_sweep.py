@@ -1,0 +1,42 @@
+"""The sweep driver resumes an interrupted sweep without redoing or losing trials."""
+
+import pytest
+
+from dbpf_jax.experiments import parse_config
+from dbpf_jax.results import ResultStore
+from dbpf_jax.sweep import TrialResult, run_sweep
+
+
+class Recorder:
+    def __init__(self, fail_after=None):
+        self.calls = []
+        self.fail_after = fail_after
+
+    def __call__(self, cell, method, seeds):
+        if self.fail_after is not None and len(self.calls) >= self.fail_after:
+            raise KeyboardInterrupt
+        self.calls.append((cell.key, method, tuple(seeds)))
+        return [TrialResult(success=s % 2 == 0, total_time=float(s % 7), collision=False, failure="",
+                            picked_object=0) for s in seeds]
+
+
+def test_interrupted_sweep_resumes(tmp_path):
+    cfg = parse_config({"scenario": {"objects": [1, 5]}, "method": {"name": ["dbpf", "dbpf-no-rs"]},
+                        "run": {"trials": 5}})
+    db = str(tmp_path / "r.sqlite")
+    first = Recorder(fail_after=3)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(cfg, db, first, batch=2, backend="test", device="cpu", progress=False)
+    with ResultStore(db) as s:
+        assert len(s.rows(cfg.name)) == 6  # three batches of two landed before the interruption
+    second = Recorder()
+    out = run_sweep(cfg, db, second, batch=2, backend="test", device="cpu", progress=False)
+    assert out["ran"] == 20 - 6 and out["skipped"] == 6
+    with ResultStore(db) as s:
+        rows = s.rows(cfg.name)
+    assert len(rows) == 20 and len({(r["cell"], r["method"], r["trial"]) for r in rows}) == 20
+    seen = {x for c in first.calls + second.calls for x in [(c[0], c[1], s) for s in c[2]]}
+    assert len(seen) == 20  # no trial ran twice
+    # paired seeds: both methods see the same seeds for the same cell and trial
+    by = {(r["cell"], r["trial"], r["method"]): r["seed"] for r in rows}
+    assert all(by[(c, t, "dbpf")] == by[(c, t, "dbpf-no-rs")] for c, t, m in by)
