@@ -28,10 +28,10 @@ def test_interrupted_sweep_resumes(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run_sweep(cfg, db, first, batch=2, backend="test", device="cpu", progress=False)
     with ResultStore(db) as s:
-        assert len(s.rows(cfg.name)) == 6  # three batches of two landed before the interruption
+        assert len(s.rows(cfg.name)) == 5  # batches of 2, 2 and 1 (one cell and method) landed before it
     second = Recorder()
     out = run_sweep(cfg, db, second, batch=2, backend="test", device="cpu", progress=False)
-    assert out["ran"] == 20 - 6 and out["skipped"] == 6
+    assert out["ran"] == 20 - 5 and out["skipped"] == 5
     with ResultStore(db) as s:
         rows = s.rows(cfg.name)
     assert len(rows) == 20 and len({(r["cell"], r["method"], r["trial"]) for r in rows}) == 20
