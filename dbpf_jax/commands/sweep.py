@@ -1,0 +1,39 @@
+"""dbpf sweep CONFIG.toml --db RESULTS.sqlite: a grid of scenarios x methods x trials, resumable."""
+
+HELP = "run a sweep of scenarios x methods x trials into an SQLite database (resumes an interrupted sweep)"
+
+
+def add_arguments(p):
+    p.add_argument("config", help="sweep config (TOML path, or a built-in name: table1, table2, table3)")
+    p.add_argument("--db", required=True, help="SQLite results database (created if missing)")
+    p.add_argument("--backend", choices=("auto", "mjx", "cpu"), default="auto",
+                   help="physics back end: MJX on a GPU, C MuJoCo on a CPU (auto picks by the JAX platform)")
+    p.add_argument("--trials", type=int, default=None, help="override run.trials (e.g. a reduced CPU run)")
+    p.add_argument("--batch", type=int, default=None, help="episodes a batch (default: fit the device memory)")
+    p.add_argument("--quality", choices=("full", "fast"), default="full",
+                   help="controller preset: the paper's settings, or a small one (low resolution, small K) for tests")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def main(args) -> int:
+    import dataclasses
+
+    from dbpf_jax.experiments import load_config
+
+    cfg = load_config(args.config)
+    if args.trials is not None:
+        if args.trials < 1:
+            raise SystemExit(f"--trials: allowed an integer >= 1; got {args.trials}")
+        cfg = dataclasses.replace(cfg, trials=args.trials)
+    from dbpf_jax.loop import make_batch_runner
+
+    runner, backend, device, batch = make_batch_runner(cfg, backend=args.backend, batch=args.batch,
+                                                       quality=args.quality)
+    from dbpf_jax.sweep import run_sweep
+
+    out = run_sweep(cfg, args.db, runner, batch=batch, backend=backend, device=device,
+                    progress=not args.no_progress)
+    print(f"{cfg.name}: ran {out['ran']} trials ({out['skipped']} already done) in {out['wall_s']:.1f} s on "
+          f"{device} ({backend}, batch {batch}); peak host memory {out['peak_host_mb']:.0f} MB"
+          + (f", peak device memory {out['peak_device_mb']:.0f} MB" if out["peak_device_mb"] else ""))
+    return 0
