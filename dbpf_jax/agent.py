@@ -1,0 +1,186 @@
+"""The whole DBPF controller of Fig. 2 as one pure, jitted step (it never imports the simulator).
+
+One 50 Hz tick, as data:
+  1. Kalman filter update with the marker measurement (30 Hz; missing -> predict only) -> v_bin, r.
+  2. On a depth tick (10 Hz; `depth_tick` is a scalar shared by the whole batch, so `lax.cond` stays a real
+     branch under vmap): crop the cloud to the estimated bin, suction candidates with U(s), M(s) with TAMN
+     (Eq. 4) -> s_opt, and the resight policy (Alg. 1) in the task model.
+  3. The task model picks the mode, the target s_tar = s_opt + r (Eq. 7) and the cost weights (arrays).
+  4. One MPPI iteration over the DBPF costs; the command is projected into the Franka limits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from dbpf_jax import perception as perc
+from dbpf_jax import predict, robot, task
+from dbpf_jax import select as sel
+from dbpf_jax.controller import ControllerConfig, ControllerParams, Observation, make_controller
+from dbpf_jax.costs import CostWeights
+from dbpf_jax.mppi import MPPIConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class DBPFConfig:
+    """Static configuration of the full controller (defaults: the paper's rates and Alg. 1 constants).
+
+    Attributes:
+        lookahead: look-ahead of the Kalman prediction r (s): perception + planning latency.
+        depth_every: control ticks between depth frames (50 Hz / 10 Hz = 5).
+        eps_env: env-collision threshold (m); smaller than STORM's 0.05 m so the cup reaches into the bin.
+    """
+
+    controller: ControllerConfig = ControllerConfig()
+    task: task.TaskConfig = task.TaskConfig()
+    select: sel.SelectConfig = sel.SelectConfig()
+    perception: perc.PerceptionConfig = perc.PerceptionConfig()
+    kalman: predict.KalmanConfig = predict.KalmanConfig()
+    intr: perc.Intrinsics = perc.d435_depth()
+    lookahead: float = 0.1
+    depth_every: int = 5
+    eps_env: float = 0.02
+
+    def __post_init__(self):
+        if self.depth_every < 1:
+            raise ValueError(f"DBPFConfig.depth_every must be >= 1 tick, got {self.depth_every}")
+        if not 0.0 <= self.lookahead <= 2.0:
+            raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
+
+    @staticmethod
+    def fast(width: int = 64, height: int = 36, particles: int = 64, horizon: int = 16) -> "DBPFConfig":
+        """A small preset for CPU tests and demos: low camera resolution and few MPPI samples."""
+        intr = perc.d435_depth(width, height)
+        return DBPFConfig(controller=ControllerConfig(mppi=MPPIConfig(num_samples=particles, horizon=horizon, knots=min(8, horizon))),
+                          task=task.TaskConfig(n_min=task.scaled_n_min(width, height)),
+                          perception=perc.PerceptionConfig(n_candidates=32), intr=intr)
+
+
+@flax.struct.dataclass
+class DBPFParams:
+    ctrl: ControllerParams
+    bin_lo: jax.Array  # (3,) bin interior, bin frame
+    bin_hi: jax.Array  # (3,)
+    select: sel.SelectParams
+
+
+@flax.struct.dataclass
+class DBPFObs:
+    """One tick's sensor data, as a real cell or the simulator gives it."""
+
+    t: jax.Array  # () episode time (s)
+    q: jax.Array  # (7,)
+    qd: jax.Array  # (7,)
+    force: jax.Array  # () axial contact force at the cup (N, pressing positive)
+    attached: jax.Array  # () bool vacuum sensor: an object is sealed to the cup
+    depth: jax.Array  # (H, W) wrist depth image (read on depth ticks only)
+    marker: jax.Array  # (3,) measured bin pose x, y, yaw (world)
+    has_marker: jax.Array  # () bool
+
+
+@flax.struct.dataclass
+class DBPFState:
+    kf: predict.KFState
+    task: task.TaskState
+    ctrl: object  # controller.CtrlState
+    perception: task.Perception
+    key: jax.Array
+    n_frames: jax.Array  # () int32 depth frames processed
+    n_empty: jax.Array  # () int32 depth frames without a usable candidate (masked, counted)
+
+
+@flax.struct.dataclass
+class DBPFCommand:
+    q: jax.Array  # (7,) joint position target
+    qd: jax.Array  # (7,) joint velocity target
+    vacuum: jax.Array  # () bool
+    mode: jax.Array  # () int32 task.Mode
+    T_target: jax.Array  # (4, 4) s_tar given to the optimiser
+    safe_stop: jax.Array  # () bool
+    d_dynamic: jax.Array  # () smallest sphere-bin distance along the plan (m)
+
+
+def make_params(panda: robot.Panda, bin_size, bin_z: float, static_centres, static_halves, static_rot,
+                cfg: DBPFConfig = DBPFConfig()) -> DBPFParams:
+    from dbpf_jax.controller import make_params as ctrl_params
+
+    lo, hi = perc.bin_box(bin_size)
+    return DBPFParams(ctrl=ctrl_params(panda, bin_size, bin_z, static_centres, static_halves, static_rot),
+                      bin_lo=lo, bin_hi=hi, select=cfg.select.params())
+
+
+def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
+    """Build (init, step) of the full DBPF controller.
+
+    Args:
+        cfg: static configuration.
+        params: robot, static scene, bin model and selection weights (closed over).
+        scorer: tool poses (B, 4, 4) -> TAM scores (B, 128), e.g. tamn.make_tamn_scorer(load_tamn()).
+
+    Returns:
+        init(q (7,), key) -> DBPFState;
+        step(state, obs: DBPFObs, ablation: task.Ablation, depth_tick: () bool, unbatched) ->
+        (state, DBPFCommand).
+    """
+    panda = params.ctrl.panda
+    c_init, c_step = make_controller(cfg.controller, params.ctrl)
+    dt = cfg.controller.dt_ctrl
+    tc = cfg.task
+
+    def init(q: jax.Array, key: jax.Array) -> DBPFState:
+        k1, k2 = jax.random.split(key)
+        none = task.Perception(fresh=jnp.asarray(False), found=jnp.asarray(False), s_opt=jnp.eye(4),
+                               n_points=jnp.asarray(0, jnp.int32), m_tam=jnp.asarray(0.0))
+        return DBPFState(kf=predict.init(cfg.kalman), task=task.init_task(), ctrl=c_init(q, k1), perception=none,
+                         key=k2, n_frames=jnp.asarray(0, jnp.int32), n_empty=jnp.asarray(0, jnp.int32))
+
+    def bin_pose_matrix(kf_state):
+        x = kf_state.x
+        return perc.planar_pose_matrix(x[0], x[1], params.ctrl.bin_z, x[2])
+
+    def step(state: DBPFState, obs: DBPFObs, abl: task.Ablation, depth_tick) -> tuple[DBPFState, DBPFCommand]:
+        key, k_perc = jax.random.split(state.key)
+        kf = predict.update(state.kf, obs.marker, obs.has_marker, jnp.asarray(dt))
+        r, v_bin = predict.predict(kf, jnp.asarray(cfg.lookahead))
+        T_bin = bin_pose_matrix(kf)
+        T_tool = robot.tool_pose(panda, obs.q)
+
+        def run_perception(_):
+            T_cam = robot.camera_pose(panda, obs.q)
+            out = perc.perceive(obs.depth, T_cam, T_bin, params.bin_lo, params.bin_hi, k_perc, cfg.intr,
+                                cfg.perception)
+            sp = params.select.replace(w=params.select.w * jnp.array([abl.tam, abl.tam, 1.0, 1.0, 1.0]))
+            s = sel.select_pose(sp, scorer, out.candidates, T_tool, state.task.s_prev, state.task.has_prev,
+                                v_bin, jnp.asarray(tc.alpha_v))
+            m_tam = jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0)  # no-TAM: Alg. 1 has no TAM test
+            found = s.found & kf.initialized
+            return task.Perception(fresh=jnp.asarray(True), found=found, s_opt=s.T_opt, n_points=out.n_points,
+                                   m_tam=m_tam)
+
+        def skip(_):
+            return state.perception.replace(fresh=jnp.asarray(False))
+
+        p = jax.lax.cond(depth_tick, run_perception, skip, None)
+        u = task.TaskInputs(t=obs.t, dt=jnp.asarray(dt), T_tool=T_tool, force=obs.force, attached=obs.attached,
+                            bin_seen=kf.initialized, T_bin=T_bin, r=r, v_bin=v_bin, perception=p)
+        ts, out = task.task_step(tc, abl, state.task, u)
+        approach = out.mode == task.Mode.APPROACH
+        w = CostWeights.default(eps_env=cfg.eps_env)
+        w = w.replace(pose_rot=w.pose_rot * out.w_pose, pose_pos=w.pose_pos * out.w_pose, vel=w.vel * out.w_vel,
+                      phi_dynamic=w.phi_dynamic * out.w_bin)
+        bin_pose = jnp.where(kf.initialized, kf.x[:3], jnp.array([10.0, 0.0, 0.0]))
+        o = Observation(q=obs.q, qd=obs.qd, T_target=out.T_target, v_bin=jnp.where(out.w_vel > 0, v_bin, 0.0),
+                        bin_pose=bin_pose, weights=w, alpha_v=jnp.where(approach, tc.alpha_v, 0.0))
+        cs, cmd = c_step(state.ctrl, o)
+        n_empty = state.n_empty + (depth_tick & ~p.found).astype(jnp.int32)
+        new = DBPFState(kf=kf, task=ts, ctrl=cs, perception=p, key=key,
+                        n_frames=state.n_frames + jnp.asarray(depth_tick, jnp.int32), n_empty=n_empty)
+        return new, DBPFCommand(q=cmd.q, qd=cmd.qd, vacuum=out.vacuum, mode=out.mode, T_target=out.T_target,
+                                safe_stop=cmd.safe_stop, d_dynamic=cmd.d_dynamic)
+
+    return init, step
+
