@@ -25,9 +25,10 @@ class KalmanConfig:
     """Noise model of the bin filter.
 
     Attributes:
-        sigma_pos: marker measurement noise, position std (m). Default from the OpenCV marker measurement
-            (dbpf_jax.sensors.MarkerConfig, calibrated in tests/test_marker.py).
-        sigma_yaw: marker measurement noise, yaw std (rad).
+        sigma_pos: marker measurement noise, position std (m). 2 mm is conservative against the 0.5-0.7 mm
+            that the OpenCV pipeline shows on noise-free renderings (dbpf_jax.sensors.MarkerConfig), to cover
+            a real camera's image noise, blur and calibration error.
+        sigma_yaw: marker measurement noise, yaw std (rad); 0.01 against 0.002 measured on renderings.
         accel_pos: white-noise acceleration spectral density of x, y (m^2/s^3). 1e-5 lets the velocity
             drift by ~3 mm/s over a second: a conveyor's near-constant speed. It gives a 2.2 mm/s velocity std
             after 1 s of 30 Hz measurements with 2 mm noise; larger values follow speed changes and pushes

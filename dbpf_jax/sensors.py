@@ -140,23 +140,27 @@ def wrist_depth(mx, dx, T_world_camera: jax.Array, key: jax.Array, intr: Intrins
 class MarkerConfig:
     """Observation model of the marker detector (dbpf_jax.marker) on the environment camera.
 
-    Noise std of the bin pose it reports, world frame; defaults measured with the OpenCV pipeline on
-    MuJoCo renderings of the cell from the environment camera (640 x 360, 42 deg, 0.85 m to the bin):
-    tests/test_marker.py::test_noise_calibration prints and checks them (`MARKER_CALIBRATION` below).
+    Noise std of the bin pose it reports, world frame, measured with that pipeline (MarkerDetector, upright
+    bin) on MuJoCo renderings of the default cell from the environment camera (1280 x 720, 42 deg, ~0.9 m to
+    the marker), over 9 bin poses x in {-0.28, 0, 0.28} m, y in {-0.05, 0, 0.05} m around the conveyor centre
+    line: std x 0.49, y 0.72, z 0.55 mm, yaw 0.106 deg; mean error (0.08, -0.43, -0.41) mm, 0.11 mrad.
+    tests/test_marker.py::test_noise_calibration re-measures them (pytest -s prints them) and checks these
+    defaults against the measurement. Rendered images carry no sensor noise: the spread is the detector's
+    pose-dependent error, modelled here as white noise.
 
     Attributes:
         rate_hz: detector rate (the paper's environment camera runs at 30 Hz).
         latency_frames: frames between exposure and result (assumed: 2 frames = 67 ms, not measured here).
         sigma_xy, sigma_z: position noise std (m); sigma_yaw: yaw noise std (rad).
-        p_drop: probability of a missed detection with a clear line of sight.
+        p_drop: probability of a missed detection with a clear line of sight (assumed, not measured).
         occlusion_slack: a ray hit closer than the marker by more than this blocks the view (m).
     """
 
     rate_hz: float = 30.0
     latency_frames: int = 2
-    sigma_xy: float = 0.0010
-    sigma_z: float = 0.0010
-    sigma_yaw: float = 0.0035
+    sigma_xy: float = 0.0007
+    sigma_z: float = 0.0006
+    sigma_yaw: float = 0.0019
     p_drop: float = 0.02
     occlusion_slack: float = 0.01
 
@@ -191,30 +195,35 @@ def marker_frame_due(t: jax.Array, dt: jax.Array, rate_hz: float) -> jax.Array:
     return jnp.floor((t + dt) * rate_hz + 1e-6) > jnp.floor(t * rate_hz + 1e-6)
 
 
-def marker_points(T_world_bin: jax.Array, bin_size) -> jax.Array:
-    """(5, 3) world points of the marker: centre and the four corners (for the line-of-sight test)."""
+def marker_points(T_world_bin: jax.Array, bin_size, n: int = 5, margin: float = 0.3) -> jax.Array:
+    """(n*n, 3) world points on an n x n grid over the marker and a `margin` of its quiet zone.
+
+    The detector needs the whole black square and a white rim around it, so the line-of-sight test samples
+    the square and its rim rather than the centre alone.
+    """
     Tm = jnp.asarray(bins.T_bin_marker(bin_size), jnp.float32)
-    L = bins.MARKER_SIZE / 2
-    local = jnp.array([[0, 0, 0, 1], [-L, L, 0, 1], [L, L, 0, 1], [L, -L, 0, 1], [-L, -L, 0, 1]], jnp.float32)
+    s = jnp.linspace(-1.0, 1.0, n) * (1 + margin) * bins.MARKER_SIZE / 2
+    gx, gy = jnp.meshgrid(s, s)
+    local = jnp.stack([gx.ravel(), gy.ravel(), jnp.zeros(n * n), jnp.ones(n * n)], -1)
     return (local @ (T_world_bin @ Tm).T)[:, :3]
 
 
 def marker_line_of_sight(mx, dx, p_world_camera: jax.Array, T_world_bin: jax.Array, bin_size, bin_body: int,
                          cfg: MarkerConfig = MarkerConfig()) -> jax.Array:
-    """() bool: the environment camera sees the marker's centre and corners unblocked and from the front.
+    """() bool: the environment camera sees the whole marker (`marker_points`) unblocked and from the front.
 
-    `mjx.ray` from the camera to each of the 5 marker points, ignoring the bin body (static id) that carries
-    the marker; any geom hit short of a point by more than `occlusion_slack` (the arm) blocks the view.
+    `mjx.ray` from the camera to each marker point, ignoring the bin body (static id) that carries the
+    marker; any geom hit short of a point by more than `occlusion_slack` (the arm) blocks the view.
     """
     from mujoco import mjx
 
-    pts = marker_points(T_world_bin, bin_size)  # (5, 3)
+    pts = marker_points(T_world_bin, bin_size)  # (25, 3), centre at index 12
     vec = pts - p_world_camera
     dist = jnp.linalg.norm(vec, axis=-1)
     hit, _ = jax.vmap(lambda v: mjx.ray(mx, dx, p_world_camera, v, bodyexclude=bin_body))(vec / dist[:, None])
     clear = (hit < 0) | (hit > dist - cfg.occlusion_slack)
     z_marker = T_world_bin[:3, :3] @ jnp.asarray(bins.T_bin_marker(bin_size)[:3, 2], jnp.float32)
-    facing = jnp.dot(z_marker, p_world_camera - pts[0]) > 0
+    facing = jnp.dot(z_marker, p_world_camera - pts[12]) > 0
     return jnp.all(clear) & facing
 
 
@@ -233,7 +242,7 @@ def marker_line_of_sight_mujoco(m, d, p_world_camera, T_world_bin, bin_size, bin
         if hit >= 0 and hit < dist - cfg.occlusion_slack:
             return False
     z_marker = np.asarray(T_world_bin)[:3, :3] @ bins.T_bin_marker(bin_size)[:3, 2]
-    return bool(np.dot(z_marker, cam - pts[0]) > 0)
+    return bool(np.dot(z_marker, cam - pts[12]) > 0)
 
 
 def marker_observe(state: MarkerState, bin_pose: jax.Array, visible: jax.Array,
