@@ -1,0 +1,152 @@
+"""Exact TAM (Eq. 1-3) against Pinocchio and NumPy, the shipped TAMN against exact TAM, and the training job."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from dbpf_jax import robot, tam, tamn
+
+
+@pytest.fixture(scope="module")
+def pin_model(panda):
+    d = robot.description_dir()
+    full = pin.buildModelFromUrdf(str(d / "urdf" / "panda.urdf"))
+    lock = [full.getJointId(n) for n in ("panda_finger_joint1", "panda_finger_joint2")]
+    model = pin.buildReducedModel(full, lock, pin.neutral(full))
+    flange = model.getFrameId("panda_link8")
+    T = np.asarray(panda.T_flange_tool, dtype=np.float64)
+    tool = model.addFrame(pin.Frame("tool", model.frames[flange].parentJoint, flange,
+                                    model.frames[flange].placement * pin.SE3(T[:3, :3], T[:3, 3]),
+                                    pin.FrameType.OP_FRAME))
+    return model, model.createData(), tool
+
+
+def pin_fk(pin_model, q):
+    model, data, tool = pin_model
+    pin.forwardKinematics(model, data, np.asarray(q, np.float64))
+    pin.updateFramePlacements(model, data)
+    return data.oMf[tool].homogeneous
+
+
+def reachable_targets(panda, n, seed):
+    """Tool poses known to be reachable: FK of configurations scattered around Q_HOME."""
+    rng = np.random.default_rng(seed)
+    q = np.asarray(robot.Q_HOME) + rng.uniform(-0.6, 0.6, size=(n, 7))
+    q = np.clip(q, np.asarray(panda.q_min) + 0.05, np.asarray(panda.q_max) - 0.05)
+    return jax.vmap(lambda x: robot.tool_pose(panda, x))(jnp.asarray(q, jnp.float32))
+
+
+def test_directions_are_unit_and_spread():
+    d = np.asarray(tam.directions(), np.float64)
+    assert d.shape == (128, 3)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-6)
+    assert np.linalg.norm(d.mean(0)) < 0.02
+    cos = d @ d.T - 2 * np.eye(128)
+    nn = np.arccos(np.clip(cos.max(1), -1, 1))  # angle to the nearest neighbour
+    assert nn.min() / nn.max() > 0.6, (nn.min(), nn.max())
+    # equal-area: every octant holds 16 +- 3 directions
+    octant = (d[:, 0] > 0) * 4 + (d[:, 1] > 0) * 2 + (d[:, 2] > 0)
+    assert np.all(np.abs(np.bincount(octant, minlength=8) - 16) <= 3)
+
+
+@pytest.mark.parametrize("free_yaw", [False, True])
+def test_ik_reproduces_reachable_poses(panda, pin_model, free_yaw):
+    cfg = tam.TamConfig(free_yaw=free_yaw)
+    T_target = reachable_targets(panda, 32, seed=1)
+    q, ok, _, _ = jax.jit(jax.vmap(lambda T: tam.solve_ik(panda, T, cfg)))(T_target)
+    q, ok = np.asarray(q), np.asarray(ok)
+    assert ok.mean() >= 0.95, ok.mean()
+    lo, hi = np.asarray(panda.q_min), np.asarray(panda.q_max)
+    for qi, Ti in zip(q[ok], np.asarray(T_target, np.float64)[ok]):
+        assert np.all(qi >= lo - 1e-6) and np.all(qi <= hi + 1e-6)
+        T = pin_fk(pin_model, qi)
+        assert np.linalg.norm(T[:3, 3] - Ti[:3, 3]) < 1e-3
+        if free_yaw:
+            ang = np.arccos(np.clip(T[:3, 2] @ Ti[:3, 2], -1, 1))
+        else:
+            ang = np.linalg.norm(pin.log3(Ti[:3, :3].T @ T[:3, :3]))
+        assert ang < 0.01
+
+
+def test_ik_reports_unreachable_poses(panda):
+    T = jnp.tile(jnp.eye(4).at[:3, :3].set(jnp.diag(jnp.array([1.0, -1.0, -1.0]))), (3, 1, 1))
+    T = T.at[:, :3, 3].set(jnp.array([[1.4, 0.0, 0.3], [0.0, -1.3, 0.5], [0.9, 0.9, 0.2]]))
+    scores, ok = jax.jit(jax.vmap(lambda x: tam.tam_scores(panda, x)))(T)
+    assert not np.asarray(ok).any()
+    np.testing.assert_array_equal(np.asarray(scores), -1.0)
+
+
+def test_condition_and_quality_index_match_pinocchio_and_numpy(panda, pin_model):
+    model, data, tool = pin_model
+    rng = np.random.default_rng(2)
+    qs = rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), size=(50, 7))
+    n = tam.directions()
+    C, I = jax.jit(jax.vmap(lambda q: (tam.inverse_condition(robot.jacobian(panda, q)),
+                                       tam.quality_index(robot.jacobian(panda, q), n))))(jnp.asarray(qs, jnp.float32))
+    for q, c, i in zip(qs, np.asarray(C), np.asarray(I)):
+        J = pin.computeFrameJacobian(model, data, q, tool, pin.LOCAL_WORLD_ALIGNED)
+        np.testing.assert_allclose(c, 1.0 / np.linalg.cond(J), rtol=1e-3)
+        np.testing.assert_allclose(i, np.linalg.norm(np.asarray(n, np.float64) @ J[:3], axis=1), rtol=1e-4, atol=1e-6)
+
+
+def test_tam_ignores_rotation_about_the_approach_axis(panda):
+    T = reachable_targets(panda, 4, seed=3)
+    Rz = jnp.eye(4).at[:2, :2].set(jnp.array([[0.0, -1.0], [1.0, 0.0]]))  # 90 deg about the tool z
+    both = jnp.concatenate([T, T @ Rz])
+    s, ok = jax.jit(jax.vmap(lambda x: tam.tam_scores(panda, x)))(both)
+    assert np.asarray(ok).all()
+    s = np.asarray(s)
+    np.testing.assert_allclose(s[:4], s[4:], atol=2e-3)
+    assert s.min() >= 0 and s.max() <= 1
+
+
+def test_shipped_tamn_matches_exact_tam_on_held_out_poses(panda):
+    model = tamn.load_tamn()
+    T = tamn.sample_poses(jax.random.PRNGKey(20_261_213), 256, model.workspace)  # not a training key
+    exact, _ = jax.jit(jax.vmap(lambda x: tam.tam_scores(panda, x)))(T)
+    pred = jax.jit(tamn.make_tamn_scorer(model))(T)
+    mse = float(jnp.mean((pred - exact) ** 2))
+    assert mse < 0.004, mse
+    # outside its workspace the network declares poses unreachable
+    far = T.at[:, 0, 3].add(2.0)
+    np.testing.assert_array_equal(np.asarray(jax.jit(tamn.make_tamn_scorer(model))(far)), -1.0)
+
+
+def test_train_tamn_small_runs_and_resumes(tmp_path):
+    import flax.serialization
+
+    from dbpf_jax import cli
+    from dbpf_jax.commands.train_tamn import presets
+
+    out = tmp_path / "run"
+    assert cli.main(["train-tamn", "--small", "--quiet", "--out", str(out), "--export", str(tmp_path / "w")]) == 0
+    summary = json.loads((out / "fit" / "summary.json").read_text())
+    assert summary["epochs"] == 20 and np.isfinite(summary["val_mse"])
+    assert (out / "fit" / "loss.png").stat().st_size > 1000
+    full = flax.serialization.msgpack_restore((out / "fit" / "checkpoint.msgpack").read_bytes())
+    assert full["train"][-1] < 0.5 * full["train"][0]  # training lowers the loss
+    model = tamn.load_tamn(tmp_path / "w")  # the exported weights load and score poses
+    assert tamn.make_tamn_scorer(model)(jnp.eye(4)[None].at[:, :3, 3].set(0.5)).shape == (1, 128)
+
+    # data: a lost chunk is redone, identically, and nothing else
+    data_cfg, train_cfg = presets(True)
+    c1 = dict(np.load(out / "data" / "chunk_00001.npz"))
+    (out / "data" / "chunk_00001.npz").unlink()
+    assert tamn.generate_dataset(robot.load_panda(), data_cfg, out / "data", progress=False)["chunks_written"] == 1
+    c1b = np.load(out / "data" / "chunk_00001.npz")
+    np.testing.assert_array_equal(c1b["pose"], c1["pose"])
+    np.testing.assert_array_equal(c1b["scores"], c1["scores"])
+
+    # training: a run cut after 7 epochs resumes from its checkpoint and ends where the uncut run ended
+    tamn.train(train_cfg, out / "data", tmp_path / "cut", progress=False, stop_after=7)
+    cut = flax.serialization.msgpack_restore((tmp_path / "cut" / "checkpoint.msgpack").read_bytes())
+    assert int(cut["epoch"]) == 7
+    tamn.train(train_cfg, out / "data", tmp_path / "cut", progress=False)
+    cut = flax.serialization.msgpack_restore((tmp_path / "cut" / "checkpoint.msgpack").read_bytes())
+    assert int(cut["epoch"]) == 20
+    for a, b in zip(jax.tree.leaves(cut["params"]), jax.tree.leaves(full["params"])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
