@@ -328,7 +328,7 @@ class TamnModel:
 
 
 def export(run_dir: Path, dest: Path | None = None, extra: dict | None = None) -> Path:
-    """Copy the weights of a finished run to dest/tamn.msgpack and its description to dest/tamn.json."""
+    """Copy the weights of a finished run to dest/tamn.msgpack (float16) and its description to dest/tamn.json."""
     run_dir, dest = Path(run_dir), Path(dest or data_dir())
     run = json.loads((run_dir / "run.json").read_text())
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -338,7 +338,8 @@ def export(run_dir: Path, dest: Path | None = None, extra: dict | None = None) -
     full = flax.serialization.msgpack_restore((run_dir / "checkpoint.msgpack").read_bytes())
     params = flax.serialization.from_state_dict(template, {"params": full["params"]})["params"]
     dest.mkdir(parents=True, exist_ok=True)
-    (dest / WEIGHTS_FILE).write_bytes(flax.serialization.to_bytes(params))
+    half = jax.tree.map(lambda a: np.asarray(a, np.float16), params)  # float16 on disk: half the size
+    (dest / WEIGHTS_FILE).write_bytes(flax.serialization.to_bytes(half))
     meta = {"width": cfg.width, "depth": cfg.depth, "workspace": run["workspace"], "n_poses": run["n_poses"],
             "train": run["train"], "summary": summary, "tam": _as_dict(tam.TamConfig()), **(extra or {})}
     (dest / META_FILE).write_text(json.dumps(meta, indent=1))
@@ -355,6 +356,7 @@ def load_tamn(path: Path | None = None) -> TamnModel:
     model = TAMN(meta["width"], meta["depth"])
     template = model.init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]
     params = flax.serialization.from_bytes(template, (d / WEIGHTS_FILE).read_bytes())
+    params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
     return TamnModel(params=params, width=meta["width"], depth=meta["depth"], workspace=ws, meta=meta)
 
 
