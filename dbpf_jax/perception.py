@@ -192,6 +192,29 @@ def _shifts(x: jax.Array, w: int, fill) -> jax.Array:
     return jnp.stack([xp[w + i:w + i + H, w + j:w + j + W] for i in range(-w, w + 1) for j in range(-w, w + 1)])
 
 
+def smallest_eigenvector(C: jax.Array) -> jax.Array:
+    """Unit eigenvector (..., 3) of the smallest eigenvalue of symmetric C (..., 3, 3), in closed form.
+
+    Eigenvalues by the trigonometric method (Smith 1961), the eigenvector as the largest cross product of two
+    rows of C - lambda_min I; ~10x faster than a batched eigh on a CPU. Where C is isotropic it returns +z.
+    """
+    q = jnp.trace(C, axis1=-2, axis2=-1) / 3
+    B = C - q[..., None, None] * jnp.eye(3)
+    p = jnp.sqrt(jnp.sum(B * B, (-2, -1)) / 6)
+    ps = jnp.maximum(p, 1e-20)
+    Bn = B / ps[..., None, None]
+    det = jnp.sum(Bn[..., 0, :] * jnp.cross(Bn[..., 1, :], Bn[..., 2, :]), -1)
+    r = jnp.clip(det / 2, -1.0, 1.0)
+    lam = q + 2 * p * jnp.cos(jnp.arccos(r) / 3 + 2 * jnp.pi / 3)
+    M = C - lam[..., None, None] * jnp.eye(3)
+    cands = jnp.stack([jnp.cross(M[..., 0, :], M[..., 1, :]), jnp.cross(M[..., 0, :], M[..., 2, :]),
+                       jnp.cross(M[..., 1, :], M[..., 2, :])], -2)  # (..., 3, 3)
+    nrm = jnp.linalg.norm(cands, axis=-1)
+    best = jnp.take_along_axis(cands, jnp.argmax(nrm, -1)[..., None, None], axis=-2)[..., 0, :]
+    bn = jnp.max(nrm, -1)
+    return jnp.where((bn > 0)[..., None], best / jnp.maximum(bn, 1e-30)[..., None], jnp.array([0.0, 0.0, 1.0]))
+
+
 def estimate_normals(p_img: jax.Array, ok: jax.Array, p_world_camera: jax.Array,
                      cfg: PerceptionConfig = PerceptionConfig()) -> tuple[jax.Array, jax.Array]:
     """PCA normals over image neighbours, oriented toward the camera.
@@ -202,16 +225,32 @@ def estimate_normals(p_img: jax.Array, ok: jax.Array, p_world_camera: jax.Array,
     Returns:
         normals (H, W, 3) unit, and (H, W) bool where at least `min_neighbours` points supported the fit.
     """
-    nb = _shifts(p_img, cfg.normal_window, 0.0)  # (K, H, W, 3)
-    nb_ok = _shifts(ok, cfg.normal_window, False) & ok[None]
-    nb_ok &= jnp.linalg.norm(nb - p_img[None], axis=-1) < cfg.normal_radius
-    w = nb_ok.astype(p_img.dtype)[..., None]
-    cnt = jnp.maximum(w.sum(0), 1.0)  # (H, W, 1)
-    mean = (w * nb).sum(0) / cnt
-    d = (nb - mean[None]) * w
-    cov = jnp.einsum("khwi,khwj->hwij", d, d) / cnt[..., None]  # (H, W, 3, 3)
-    _, vec = jnp.linalg.eigh(cov + 1e-12 * jnp.eye(3))
-    n = vec[..., :, 0]  # smallest eigenvalue
+    # one pass over the window offsets with elementwise sums on (H, W) planes: XLA on a CPU is ~30x slower
+    # reducing a stacked (K, H, W, 3) array over K than numpy
+    H, W = ok.shape
+    w_ = cfg.normal_window
+    pc = [jnp.pad(p_img[..., i], w_) for i in range(3)]
+    okp = jnp.pad(ok, w_)
+    cnt = jnp.zeros((H, W))
+    s1 = [jnp.zeros((H, W)) for _ in range(3)]
+    s2 = [[jnp.zeros((H, W)) for _ in range(3)] for _ in range(3)]
+    for di in range(-w_, w_ + 1):
+        for dj in range(-w_, w_ + 1):
+            d = [pc[i][w_ + di:w_ + di + H, w_ + dj:w_ + dj + W] - p_img[..., i] for i in range(3)]
+            m = okp[w_ + di:w_ + di + H, w_ + dj:w_ + dj + W] & ok
+            m &= d[0] ** 2 + d[1] ** 2 + d[2] ** 2 < cfg.normal_radius ** 2
+            wt = m.astype(p_img.dtype)
+            cnt = cnt + wt
+            for i in range(3):
+                s1[i] = s1[i] + wt * d[i]
+                for j in range(i, 3):
+                    s2[i][j] = s2[i][j] + wt * d[i] * d[j]
+    c = jnp.maximum(cnt, 1.0)
+    mean = [s1[i] / c for i in range(3)]
+    cov_ij = lambda i, j: s2[min(i, j)][max(i, j)] / c - mean[i] * mean[j]  # noqa: E731
+    cov = jnp.stack([jnp.stack([cov_ij(i, j) for j in range(3)], -1) for i in range(3)], -2)  # (H, W, 3, 3)
+    cnt = cnt[..., None]
+    n = smallest_eigenvector(cov)
     to_cam = p_world_camera - p_img
     n = jnp.where((jnp.sum(n * to_cam, -1) < 0)[..., None], -n, n)
     return n, ok & (cnt[..., 0] >= cfg.min_neighbours) & jnp.all(jnp.isfinite(n), -1)

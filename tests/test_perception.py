@@ -211,3 +211,24 @@ def test_intrinsics_scale_keeps_the_d435_field_of_view():
         SuctionConfig(cup_radius=1.0)
     with pytest.raises(ValueError, match="n_candidates"):
         PerceptionConfig(n_candidates=0)
+
+
+def test_pca_normals_match_eigh_and_a_tilted_plane():
+    rng = np.random.default_rng(2)
+    P = rng.normal(size=(500, 12, 3)) * [0.01, 0.007, 0.0004]
+    R = np.linalg.qr(rng.normal(size=(500, 3, 3)))[0]
+    C = np.einsum("nki,nkj->nij", P @ R.transpose(0, 2, 1), P @ R.transpose(0, 2, 1)) / 12
+    v = np.asarray(perception.smallest_eigenvector(jnp.asarray(C, jnp.float32)))
+    assert np.abs(np.sum(v * np.linalg.eigh(C)[1][:, :, 0], 1)).min() > 0.9999
+    # a plane z = 0.2 x + 0.1 y seen from above: every interior pixel gets its normal, facing the camera
+    intr = INTR
+    T = _T_cam((0.0, 0.0, 0.5))
+    rays = perception.pixel_rays(intr) @ T[:3, :3].T  # world directions with unit depth (world z = -1)
+    n_true = np.array([-0.2, -0.1, 1.0]) / np.linalg.norm([-0.2, -0.1, 1.0])
+    o = T[:3, 3]
+    tt = -(o @ n_true) / (rays @ n_true)  # ray parameter to the plane n.x = 0
+    p = o + tt[..., None] * rays
+    normals, ok = perception.estimate_normals(jnp.asarray(p, jnp.float32), jnp.ones(p.shape[:2], bool),
+                                              jnp.asarray(o, jnp.float32))
+    assert bool(ok[1:-1, 1:-1].all())
+    assert np.abs(np.asarray(normals)[1:-1, 1:-1] @ n_true - 1).max() < 1e-4
