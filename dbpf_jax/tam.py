@@ -13,8 +13,8 @@ Choices made here (the paper leaves them open):
   do not depend on that rotation: TAM is a function of position and approach axis.
 - cond(J) uses the full 6 x 7 geometric Jacobian (linear and angular rows, Pinocchio's LOCAL_WORLD_ALIGNED);
   I(q, n) uses its linear 3 x 7 part, because n is a Cartesian moving direction (a unit 3-vector).
-- Scale: raw I * C is small (about 0.03-0.3 here), so T is divided by ``TamConfig.t_scale`` (the 99.9th
-  percentile of I * C over the picking workspace, measured once) and clipped to [0, 1]. An unreachable pose gets
+- Scale: raw I * C is small (about 0.01-0.1 over the picking workspace of dbpf_jax/tamn.py; 99.9th percentile
+  0.096, measured), so T is divided by ``TamConfig.t_scale`` = 0.1 and clipped to [0, 1]. An unreachable pose gets
   T = -1 in every direction (C = -1 with I taken as 1, since no q exists to evaluate I at).
 - Directions: 128 points of a Fibonacci sphere (``directions``).
 """

@@ -1,8 +1,9 @@
 """TAMN: the Tendency-Aware Manipulability Network (Section III-A), its data set and its training job.
 
 The network maps a suction tool pose to the 128 TAM scores T(p, n_k) of ``dbpf_jax.tam`` (one per Fibonacci
-direction n_k). Pose encoding (6 numbers): the tool position scaled to [-1, 1] over the workspace box, and the
-approach (tool z) axis. The rotation about the approach axis is left out because exact TAM does not depend on
+direction n_k). Pose encoding (``encode``): the tool position scaled to [-1, 1] over the workspace box and the
+approach (tool z) axis, plus two functions of these that the reachability boundary follows (the flange point and
+its distance from the shoulder). The rotation about the approach axis is left out because exact TAM does not depend on
 it (see dbpf_jax/tam.py). Poses outside the training workspace are scored -1 (unreachable) by the scorer,
 since the network knows nothing there.
 
@@ -75,11 +76,22 @@ def sample_poses(key: jax.Array, n: int, ws: Workspace = Workspace()) -> jax.Arr
     return T.at[:, :3, 0].set(x).at[:, :3, 1].set(y).at[:, :3, 2].set(z).at[:, :3, 3].set(p)
 
 
+# Derived inputs that make reachability easy to learn: the flange point (tool point moved back along the approach
+# axis by flange + tool length, 0.107 + 0.12 m) and its distance from the shoulder (joint 2, 0.333 m above link0).
+FLANGE_BACK = 0.227
+SHOULDER = (0.0, 0.0, 0.333)
+N_INPUTS = 10
+
+
 def encode(T_base_tool: jax.Array, ws: Workspace = Workspace()) -> jax.Array:
-    """Network input (..., 6): position scaled to [-1, 1] over the box, then the approach axis."""
+    """Network input (..., 10): position scaled to [-1, 1] over the box, the approach axis, the flange point
+    (same scaling) and its distance from the shoulder (scaled so that 0.4-1.0 m maps to -1..1)."""
     lo, hi = ws.bounds()
-    p = (T_base_tool[..., :3, 3] - (lo + hi) / 2) / ((hi - lo) / 2)
-    return jnp.concatenate([p, T_base_tool[..., :3, 2]], axis=-1)
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    p, z = T_base_tool[..., :3, 3], T_base_tool[..., :3, 2]
+    w = p - FLANGE_BACK * z
+    r = jnp.linalg.norm(w - jnp.asarray(SHOULDER), axis=-1, keepdims=True)
+    return jnp.concatenate([(p - mid) / half, z, (w - mid) / half, (r - 0.7) / 0.3], axis=-1)
 
 
 def in_workspace(T_base_tool: jax.Array, ws: Workspace = Workspace(), margin: float = 1e-3) -> jax.Array:
@@ -92,7 +104,7 @@ def in_workspace(T_base_tool: jax.Array, ws: Workspace = Workspace(), margin: fl
 
 
 class TAMN(nn.Module):
-    """MLP: pose encoding (..., 6) -> TAM scores (..., 128)."""
+    """MLP: pose encoding (..., 10) -> TAM scores (..., 128)."""
 
     width: int = 256
     depth: int = 3
@@ -185,7 +197,7 @@ class TrainConfig:
     """The paper's recipe: MSE, Adam with learning rate 1e-4, 200 epochs; a held-out validation split."""
 
     epochs: int = 200
-    batch_size: int = 256
+    batch_size: int = 64
     lr: float = 1e-4
     val_fraction: float = 0.1
     width: int = 256
@@ -334,7 +346,7 @@ def export(run_dir: Path, dest: Path | None = None, extra: dict | None = None) -
     summary = json.loads((run_dir / "summary.json").read_text())
     cfg = TrainConfig(**run["train"])
     model = TAMN(cfg.width, cfg.depth)
-    template = {"params": model.init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]}
+    template = {"params": model.init(jax.random.PRNGKey(0), jnp.zeros((1, N_INPUTS)))["params"]}
     full = flax.serialization.msgpack_restore((run_dir / "checkpoint.msgpack").read_bytes())
     params = flax.serialization.from_state_dict(template, {"params": full["params"]})["params"]
     dest.mkdir(parents=True, exist_ok=True)
@@ -354,7 +366,7 @@ def load_tamn(path: Path | None = None) -> TamnModel:
     meta = json.loads((d / META_FILE).read_text())
     ws = Workspace(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["workspace"].items()})
     model = TAMN(meta["width"], meta["depth"])
-    template = model.init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]
+    template = model.init(jax.random.PRNGKey(0), jnp.zeros((1, N_INPUTS)))["params"]
     params = flax.serialization.from_bytes(template, (d / WEIGHTS_FILE).read_bytes())
     params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
     return TamnModel(params=params, width=meta["width"], depth=meta["depth"], workspace=ws, meta=meta)

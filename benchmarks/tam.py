@@ -1,0 +1,97 @@
+"""Exact TAM (batched IK, Eq. 1-3) vs TAMN for 1,024 candidate poses: one episode and a batch of episodes.
+
+    python benchmarks/tam.py --out out/bench            # CPU scale: 1 and 4 episodes
+    python benchmarks/tam.py --full --out out/bench     # GPU scale: 1 and 256 episodes
+
+Compile time is reported apart from run time; every timing blocks on the outputs. Also times the whole
+selection (Eq. 4) with each scorer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+
+def timed(f, *args, repeats: int):
+    import jax
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    compile_s = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        runs.append(time.perf_counter() - t0)
+    return compile_s, statistics.median(runs)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for tam.json")
+    ap.add_argument("--full", action="store_true", help="GPU scale (256 episodes)")
+    ap.add_argument("--candidates", type=int, default=1024)
+    ap.add_argument("--weights", type=Path, default=None, help="folder with tamn.msgpack (default: shipped)")
+    args = ap.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    from dbpf_jax import tam, tamn
+    from dbpf_jax.poses import Candidates
+    from dbpf_jax.robot import load_panda
+    from dbpf_jax.select import SelectConfig, select_pose
+
+    panda = load_panda()
+    model = tamn.load_tamn(args.weights)
+    exact, net = tam.make_exact_scorer(panda), tamn.make_tamn_scorer(model)
+    n = args.candidates
+    batches = (1, 256) if args.full else (1, 4)
+    device = jax.devices()[0].device_kind
+    rows = []
+    for E in batches:
+        T = tamn.sample_poses(jax.random.PRNGKey(E), E * n, model.workspace).reshape(E, n, 4, 4)
+        for name, scorer in (("TAMN", net), ("exact TAM", exact)):
+            f = jax.jit(jax.vmap(scorer))
+            rep = 1 if name == "exact TAM" and not args.full else 3 if name == "exact TAM" else 20
+            c, r = timed(f, T, repeats=rep)
+            rows.append({"what": "scores", "scorer": name, "episodes": E, "candidates": n, "compile_s": c,
+                         "run_s": r, "poses_per_s": E * n / r})
+            print(rows[-1], flush=True)
+        # the whole selection (Eq. 4) per episode, with each scorer
+        c_ = Candidates(position=T[..., :3, 3], normal=-T[..., :3, 2], score=jnp.full((E, n), 0.5),
+                        valid=jnp.ones((E, n), bool))
+        T_t = T[:, 0]  # (E, 4, 4) current tool pose: the first candidate's pose
+        prm = SelectConfig().params()
+        for name, scorer in (("TAMN", net), ("exact TAM", exact)):
+            if name == "exact TAM" and E > 1 and not args.full:
+                continue  # the exact scores above already take most of a minute here
+            g = jax.jit(jax.vmap(lambda c, Tt, s=scorer: select_pose(prm, s, c, Tt, Tt, True, jnp.array([0.08, 0, 0]),
+                                                                     0.05).index))
+            c, r = timed(g, c_, T_t, repeats=1 if name == "exact TAM" else 20)
+            rows.append({"what": "select (Eq. 4)", "scorer": name, "episodes": E, "candidates": n,
+                         "compile_s": c, "run_s": r})
+            print(rows[-1], flush=True)
+    speedup = {}
+    for what in ("scores", "select (Eq. 4)"):
+        for E in batches:
+            a = [r for r in rows if r["what"] == what and r["scorer"] == "exact TAM" and r["episodes"] == E]
+            b = [r for r in rows if r["what"] == what and r["scorer"] == "TAMN" and r["episodes"] == E]
+            if a and b:
+                speedup[f"{what}, {E} episodes"] = a[0]["run_s"] / b[0]["run_s"]
+    result = {"device": device, "backend": jax.default_backend(), "rows": rows, "speedup_tamn_over_exact": speedup,
+              "tam_config": tam.TamConfig().__dict__, "tamn": {"width": model.width, "depth": model.depth}}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "tam.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps(speedup, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.exit(main())
