@@ -16,8 +16,11 @@ Layout (world frame, metres; z up):
     the link's collision mesh (robot.mesh_vertices); no meshes in the model. Actuation: one affine servo per joint,
     tau = kp (q* - q) + kv (qd* - qd), ctrl = kp q* + kv qd*, limited to the URDF effort, gravity compensated.
 
-Contact masks (contype / conaffinity bits): static 1, bin 2, objects 4, arm 8, tool 16. Pairs simulated:
-object-object, object-bin, tool-object, arm/tool-bin, arm/tool-static. Not simulated (for speed): arm links vs
+Contact masks (contype / conaffinity bits): bin 2, objects 4, tool 16. Contacts simulated: object-object,
+object-bin, tool capsule and cup vs objects. Robot (arm capsules, camera housing, tool, cup) vs bin, table and
+conveyor is *detected*, not simulated: sim.robot_env_distance checks the same capsules against the cuboids of
+cell_info every control tick and flags the episode as a collision (a collision ends a trial as a failure, and 80
+capsule-box contact pairs would cost more than all the rest of the physics). Not simulated at all: arm links vs
 objects, objects vs table/conveyor (an object leaving the bin falls out of the cell), bin vs conveyor (the bin
 rides on joints).
 """
@@ -51,7 +54,7 @@ STATIC_BOXES = {  # name: (centre, half size), axis-aligned
     "table": ((0.0, 0.1, -0.475), (0.4, 0.3, 0.375)),
     "conveyor": ((0.0, CONVEYOR_Y, -CONVEYOR_HALF[2]), CONVEYOR_HALF),
 }
-STATIC, BIN, OBJ, ARM, TOOL = 1, 2, 4, 8, 16
+BIN, OBJ, TOOL = 2, 4, 16  # contype bits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -376,7 +379,7 @@ def _arm_xml(scenario: Scenario) -> str:
             f'<joint name="{robot.ARM_JOINTS[i]}" axis="{_f(urdf["axis"][i])}" range="{lo:.6g} {hi:.6g}" '
             f'armature="{ph.armature}" damping="0.0" actuatorgravcomp="true"/>'
             f'<geom name="{name}_c" type="capsule" fromto="{_f(a)} {_f(b)}" size="{r:.6g}" material="white" '
-            f'contype="{ARM}" conaffinity="{STATIC | BIN}"/>')
+            f'contype="0" conaffinity="0"/>')
     T8 = urdf["T_parent_joint"][7]
     cam = robot.camera_in_flange(tool)
     R_cam = cam[:3, :3] @ OPTICAL_TO_MUJOCO
@@ -388,13 +391,13 @@ def _arm_xml(scenario: Scenario) -> str:
         f'<camera name="wrist" pos="{_f(cam[:3, 3])}" quat="{_f(_quat(R_cam))}" fovy="{WRIST_CAMERA.fovy}" '
         f'resolution="{WRIST_CAMERA.width} {WRIST_CAMERA.height}"/>'
         f'<geom name="camera_c" type="capsule" fromto="{_f(co + [-0.03, 0, -0.01])} {_f(co + [0.03, 0, -0.01])}" '
-        f'size="0.02" mass="0.1" material="dark" contype="{TOOL}" conaffinity="{STATIC | BIN}"/>'
+        f'size="0.02" mass="0.1" material="dark" contype="0" conaffinity="0"/>'
         f'<body name="tool" quat="{_f(yaw)}" gravcomp="1">'
         f'<geom name="tool_c" type="capsule" fromto="0 0 {tool.radius:.6g} 0 0 {tool.length - 2 * cup_r - 0.004:.6g}" '
-        f'size="{tool.radius:.6g}" mass="0.25" material="grey" contype="{TOOL}" conaffinity="{STATIC | BIN}"/>'
+        f'size="{tool.radius:.6g}" mass="0.25" material="grey" contype="{TOOL}" conaffinity="0"/>'
         f'<body name="cup" pos="0 0 {tool.length:.6g}" gravcomp="1">'
         f'<geom name="cup" type="sphere" pos="0 0 {-cup_r:.6g}" size="{cup_r:.6g}" mass="0.02" material="cup" '
-        f'contype="{TOOL}" conaffinity="{STATIC | BIN}" friction="1.2 0.02 0.001"/>'
+        f'contype="{TOOL}" conaffinity="0" friction="1.2 0.02 0.001"/>'
         f'<site name="tool" size="0.004" rgba="1 0 0 1"/>'
         '</body></body></body>')
     return "".join(body) + "</body>" * 8
@@ -419,7 +422,7 @@ def model_xml(scenario: Scenario, objects: list[dict]) -> str:
     c, half = bins.bin_cuboids(scenario.bin_size)
     Tm = bins.T_bin_marker(scenario.bin_size)
     statics = "".join(_geom_box(n, p, s, (0.55, 0.55, 0.6, 1) if n != "conveyor" else (0.15, 0.15, 0.17, 1),
-                                STATIC, 0) for n, (p, s) in STATIC_BOXES.items())
+                                0, 0) for n, (p, s) in STATIC_BOXES.items())
     walls = "".join(_geom_box(f"bin_{k}", c[k], half[k], (0.2, 0.45, 0.8, 1), BIN, 0, mat="bin")
                     for k in range(5))
     # the marker: a thin visual plate on the -y wall, texture facing out (plate z = marker z)

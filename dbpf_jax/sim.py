@@ -1,0 +1,570 @@
+"""Batched bin-picking environment on MuJoCo MJX: pure `reset(key)` / `step(state, command)` / `observe(state)`.
+
+One control tick = 20 ms (50 Hz) = `PhysicsConfig.substeps` physics steps of `PhysicsConfig.dt` (4 ms x 5).
+The command holds the joint position target q* (7,), velocity target qd* (7,) and vacuum on/off; the servos apply
+tau = kp (q* - q) + kv (qd* - qd) (scene.py).
+
+Everything that decides an episode's outcome -- bin motion, suction, metrics -- is in the backend-independent
+functions `bin_velocity` and `post_tick`, which the C MuJoCo back end (sim_cpu.py) calls on the same arrays, so
+both back ends follow one rule. `make_env(scenario, backend="mjx"|"cpu")` returns either.
+
+Batched sweeps over scenarios with equal object counts: `stack_params([env_a, env_b, ...])` returns
+(params_batch, in_axes) with only the differing model fields batched; vmap `step_fn` over them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dbpf_jax import bins, robot, scene
+
+MOTION_CODE = {name: i for i, name in enumerate(scene.MOTIONS)}
+N_SEGMENTS = 64  # varying-speed segments
+N_PUSHES = 6  # disturbances per episode
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Suction, metric and motion-profile parameters.
+
+    Attributes:
+        seal_dist: the cup counts as touching an object when their distance is below this (m).
+        align_max_deg: largest angle between the tool axis and the contact normal for a seal.
+        rel_speed_max: largest cup-object relative speed for attaching (m/s).
+        hold_time: a lifted object must stay attached this long for success (s).
+        lift_clearance: the object's lowest point must be this far above the rim (m).
+        collision_tol: robot-environment penetration counted as a collision (m).
+        varying_period: seconds per random speed segment of the "varying" profile.
+        stop_x: where a "dynamic_to_static" bin stops (world x, m); also the "static"/"disturbed" bin place.
+        push_delay: (min, max) s between the robot starting to move and the first push, and between pushes.
+        push_dist: (min, max) displacement of one push (m); push_time (min, max) its duration (s).
+        push_y_max: pushes keep the bin within this lateral offset from the conveyor centre (m).
+        start_jitter: uniform jitter of the bin's start x (m).
+    """
+
+    seal_dist: float = 0.001
+    align_max_deg: float = 25.0
+    rel_speed_max: float = 0.05
+    hold_time: float = 0.3
+    lift_clearance: float = 0.01
+    collision_tol: float = 0.0
+    varying_period: float = 1.0
+    stop_x: float = 0.0
+    push_delay: tuple = (0.5, 2.5)
+    push_dist: tuple = (0.03, 0.08)
+    push_time: tuple = (0.4, 0.8)
+    push_y_max: float = 0.08
+    start_jitter: float = 0.02
+
+    def __post_init__(self):
+        if not 0.0 < self.align_max_deg <= 90.0:
+            raise ValueError(f"EnvConfig.align_max_deg must be in (0, 90], got {self.align_max_deg}")
+        for f in ("seal_dist", "rel_speed_max", "hold_time", "varying_period"):
+            if getattr(self, f) <= 0:
+                raise ValueError(f"EnvConfig.{f} must be > 0, got {getattr(self, f)}")
+
+
+@flax.struct.dataclass
+class Metrics:
+    """Per-episode outcome, latched inside the step. Times in s of simulated time (inf = not yet)."""
+
+    success: jax.Array  # () bool: an object lifted clear of the rim and held for hold_time
+    t_lift: jax.Array  # () time the successful lift began
+    t_enter: jax.Array  # () time the bin entered the picking region
+    collision: jax.Array  # () bool: robot or tool touched the bin, conveyor or table
+    t_collision: jax.Array  # ()
+    picked: jax.Array  # () int32 object id of the success, -1 none
+    unstable: jax.Array  # () bool: NaN / blow-up; the episode's physics is frozen from then on
+    min_env_dist: jax.Array  # () smallest robot-environment distance seen (m)
+
+
+@flax.struct.dataclass
+class Tick:
+    """Backend-independent episode state carried between control ticks."""
+
+    attached: jax.Array  # () int32 object welded to the cup, -1 none
+    eq_data: jax.Array  # (n_obj, 11) weld rows: anchor, relpos, relquat, torquescale
+    rel_prev: jax.Array  # (n_obj, 3) p_obj - p_tool at the previous tick
+    lift_since: jax.Array  # () start of the current lift (inf if not lifted)
+    t_robot_start: jax.Array  # () first time the arm moved (inf before)
+    plan_speed: jax.Array  # (N_SEGMENTS,) varying profile
+    push_t0: jax.Array  # (N_PUSHES,) push start offsets after the robot starts
+    push_v: jax.Array  # (N_PUSHES, 2) push velocities
+    push_dt: jax.Array  # (N_PUSHES,) push durations
+    metrics: Metrics
+
+
+@flax.struct.dataclass
+class Params:
+    """Everything per scenario, batchable over scenarios with the same model structure."""
+
+    mx: object  # mjx.Model
+    layouts: jax.Array  # (L, nq)
+    motion: jax.Array  # () int32 MOTION_CODE
+    speed: jax.Array  # (2,) min, max (equal unless varying)
+    bin_start: jax.Array  # (2,) x, y of the bin frame at zero joint displacement
+    rim_z: jax.Array  # () world z of the bin rim
+    obj_radius: jax.Array  # (n_obj,) bounding radius of each object
+    box_c: jax.Array  # (S, 3) static obstacle centres
+    box_h: jax.Array  # (S, 3)
+    box_R: jax.Array  # (S, 3, 3)
+    kp: jax.Array  # (7,)
+    kv: jax.Array  # (7,)
+    q_min: jax.Array  # (7,)
+    q_max: jax.Array  # (7,)
+    ids: dict = flax.struct.field(pytree_node=False)
+    cfg: EnvConfig = flax.struct.field(pytree_node=False)
+    substeps: int = flax.struct.field(pytree_node=False, default=5)
+    dt: float = flax.struct.field(pytree_node=False, default=0.004)
+
+
+def _static_ids(ids: dict) -> dict:
+    return {k: (tuple(int(x) for x in v) if isinstance(v, np.ndarray) else int(v)) for k, v in ids.items()}
+
+
+def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Params:
+    """Host side: the arrays of a built scene (mx: an mjx.Model of sc.model, put here if None)."""
+    from mujoco import mjx
+
+    s, info = sc.scenario, sc.info
+    lo, hi = (s.speed, s.speed) if not isinstance(s.speed, tuple) else s.speed
+    ph = s.physics
+    urdf = robot.parse_urdf(robot.description_dir() / "urdf" / "panda.urdf")
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return Params(
+        mx=mjx.put_model(sc.model) if mx is None else mx, layouts=f(sc.layouts),
+        motion=jnp.int32(MOTION_CODE[s.motion]), speed=f([lo, hi]),
+        bin_start=f(info["bin_start"][:2]), rim_z=f(scene.BIN_Z + s.bin_size[2]),
+        obj_radius=f([np.linalg.norm(o["half"]) for o in sc.objects]),
+        box_c=f(info["static_centres"]), box_h=f(info["static_half"]), box_R=f(info["static_rot"]),
+        kp=f(ph.kp), kv=f(ph.kv), q_min=f(urdf["q_min"]), q_max=f(urdf["q_max"]),
+        ids=_static_ids(sc.ids), cfg=cfg, substeps=ph.substeps, dt=ph.dt)
+
+
+# ----------------------------------------------------------------------------------------- geometry
+
+
+def box_sdf(p: jax.Array, c: jax.Array, R: jax.Array, h: jax.Array) -> jax.Array:
+    """Signed distance of points p (..., 3) to a box (centre c (3,), rotation R (3, 3), half sizes h (3,))."""
+    q = jnp.abs((p - c) @ R) - h
+    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+
+
+def capsule_box_distance(a, b, r, c, R, h, iters: int = 24) -> jax.Array:
+    """Signed distance between capsules (a, b (C, 3), r (C,)) and boxes (c (B, 3), R (B, 3, 3), h (B, 3)).
+
+    The box SDF is convex along a segment, so a golden-section search over the segment parameter finds the
+    nearest point (to 0.618^iters of the segment length). Returns (C, B).
+    """
+    def one(a, b, r, c, R, h):
+        g = 0.5 * (math.sqrt(5.0) - 1.0)
+        fn = lambda t: box_sdf(a + t * (b - a), c, R, h)  # noqa: E731
+
+        def body(_, lohi):
+            lo, hi = lohi
+            t1, t2 = hi - g * (hi - lo), lo + g * (hi - lo)
+            left = fn(t1) < fn(t2)
+            return jnp.where(left, lo, t1), jnp.where(left, t2, hi)
+
+        lo, hi = jax.lax.fori_loop(0, iters, body, (0.0, 1.0))
+        d = jnp.minimum(jnp.minimum(fn(0.5 * (lo + hi)), fn(0.0)), fn(1.0))
+        return d - r
+
+    inner = jax.vmap(one, in_axes=(None, None, None, 0, 0, 0))
+    return jax.vmap(inner, in_axes=(0, 0, 0, None, None, None))(a, b, r, c, R, h)
+
+
+def robot_env_distance(p: Params, geom_xpos, geom_xmat) -> jax.Array:
+    """Smallest signed distance (scalar, m) between the robot's capsules (arm, camera housing, tool, cup) and
+    the bin walls plus the static cuboids (pedestal, table, conveyor). geom_xpos (G, 3), geom_xmat (G, 3, 3)."""
+    rg = np.array(p.ids["robot_geoms"])
+    bg = np.array(p.ids["bin_geoms"])
+    size = p.mx.geom_size[rg]  # (C, 3): capsule radius, half length; sphere radius
+    half_len = jnp.where(jnp.asarray(p.mx.geom_type)[rg] == 3, size[:, 1], 0.0)
+    axis = geom_xmat[rg][:, :, 2]
+    a = geom_xpos[rg] - axis * half_len[:, None]
+    b = geom_xpos[rg] + axis * half_len[:, None]
+    c = jnp.concatenate([geom_xpos[bg], p.box_c])
+    R = jnp.concatenate([geom_xmat[bg], p.box_R])
+    h = jnp.concatenate([p.mx.geom_size[bg], p.box_h])
+    return jnp.min(capsule_box_distance(a, b, size[:, 0], c, R, h))
+
+
+def _quat_conj(q):
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+# ----------------------------------------------------------------------------------------- shared rules
+
+
+@flax.struct.dataclass
+class Command:
+    q: jax.Array  # (7,) joint position target (rad), clipped to the URDF limits
+    qd: jax.Array  # (7,) joint velocity target (rad/s)
+    vacuum: jax.Array  # () bool
+
+
+@flax.struct.dataclass
+class Physics:
+    """What a back end reports after the substeps of one tick (one episode)."""
+
+    time: jax.Array  # ()
+    qpos: jax.Array  # (nq,)
+    qvel: jax.Array  # (nv,)
+    geom_xpos: jax.Array  # (G, 3)
+    geom_xmat: jax.Array  # (G, 3, 3)
+    xpos: jax.Array  # (nbody, 3)
+    xquat: jax.Array  # (nbody, 4)
+    cup_dist: jax.Array  # (n_obj,) cup-object distance, inf without a contact
+    cup_normal: jax.Array  # (n_obj, 3) contact normal from the cup into the object
+    force: jax.Array  # (3,) cup force sensor (site frame)
+
+
+def sample_plan(p: Params, key: jax.Array):
+    """Per-episode motion profile: varying speeds (N_SEGMENTS,), pushes (start offsets, velocities, durations)."""
+    cfg = p.cfg
+    k1, k2, k3, k4, k5 = jax.random.split(key, 5)
+    speeds = jax.random.uniform(k1, (N_SEGMENTS,), minval=p.speed[0], maxval=p.speed[1])
+    delay = jax.random.uniform(k2, (N_PUSHES,), minval=cfg.push_delay[0], maxval=cfg.push_delay[1])
+    dur = jax.random.uniform(k3, (N_PUSHES,), minval=cfg.push_time[0], maxval=cfg.push_time[1])
+    ang = jax.random.uniform(k4, (N_PUSHES,), minval=-math.pi, maxval=math.pi)
+    dist = jax.random.uniform(k5, (N_PUSHES,), minval=cfg.push_dist[0], maxval=cfg.push_dist[1])
+    disp = dist[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], 1)  # (N_PUSHES, 2)
+
+    def keep_on_belt(off, d):  # flip a push that would carry the bin off the belt's centre band
+        dy = jnp.where(jnp.abs(off[1] + d[1]) > cfg.push_y_max, -d[1], d[1])
+        dx = jnp.where(jnp.abs(off[0] + d[0]) > 2 * cfg.push_y_max, -d[0], d[0])
+        d = jnp.array([dx, dy])
+        return off + d, d
+
+    _, disp = jax.lax.scan(keep_on_belt, jnp.zeros(2), disp)
+    t0 = jnp.cumsum(delay) + jnp.concatenate([jnp.zeros(1), jnp.cumsum(dur)[:-1]])
+    return speeds, t0, disp / dur[:, None], dur
+
+
+def start_x(p: Params, key: jax.Array) -> jax.Array:
+    """World x of the bin frame at reset: upstream for moving profiles, at stop_x for static ones."""
+    jit = jax.random.uniform(key, (), minval=-p.cfg.start_jitter, maxval=p.cfg.start_jitter)
+    static = (p.motion == MOTION_CODE["static"]) | (p.motion == MOTION_CODE["disturbed"])
+    return jnp.where(static, p.cfg.stop_x, p.bin_start[0]) + jit
+
+
+def bin_velocity(p: Params, tick: Tick, time: jax.Array, bin_xy: jax.Array) -> jax.Array:
+    """Commanded bin velocity (2,) at `time` for the scenario's motion profile (world xy, m/s)."""
+    cfg = p.cfg
+    s = time / cfg.varying_period
+    i = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, N_SEGMENTS - 2)
+    frac = jnp.clip(s - i, 0.0, 1.0)
+    v_vary = tick.plan_speed[i] * (1 - frac) + tick.plan_speed[i + 1] * frac
+    v_stop = jnp.clip(2.0 * (cfg.stop_x - bin_xy[0]), 0.0, p.speed[0])
+    tau = time - tick.t_robot_start - tick.push_t0  # (N_PUSHES,)
+    active = (tau >= 0) & (tau < tick.push_dt)
+    v_push = jnp.sum(jnp.where(active[:, None], tick.push_v, 0.0), 0)
+    vx = jnp.select([p.motion == MOTION_CODE[m] for m in ("constant", "varying", "dynamic_to_static")],
+                    [p.speed[0], v_vary, v_stop], 0.0)
+    return jnp.where(p.motion == MOTION_CODE["disturbed"], v_push, jnp.array([vx, 0.0]))
+
+
+def init_tick(p: Params, key: jax.Array, x0: jax.Array) -> Tick:
+    speeds, t0, v, dt = sample_plan(p, key)
+    n = len(p.ids["obj_body"])
+    inf = jnp.float32(jnp.inf)
+    rows = jnp.asarray(p.mx.eq_data)[np.array(p.ids["weld"])]
+    m = Metrics(success=jnp.bool_(False), t_lift=inf,
+                t_enter=jnp.where(jnp.abs(x0) <= scene.PICK_HALF_X, 0.0, inf), collision=jnp.bool_(False),
+                t_collision=inf, picked=jnp.int32(-1), unstable=jnp.bool_(False), min_env_dist=inf)
+    return Tick(attached=jnp.int32(-1), eq_data=rows, rel_prev=jnp.zeros((n, 3)), lift_since=inf,
+                t_robot_start=inf, plan_speed=speeds, push_t0=t0, push_v=v, push_dt=dt, metrics=m)
+
+
+def post_tick(p: Params, tick: Tick, ph: Physics, vacuum: jax.Array, unstable: jax.Array) -> Tick:
+    """Suction rule and metrics after one control tick (both back ends).
+
+    Suction: with vacuum on and nothing attached, object k attaches if the cup touches it (distance below
+    seal_dist), the contact normal is within align_max_deg of the tool axis and the cup-object relative speed is
+    below rel_speed_max; its weld takes the current relative pose. Vacuum off releases.
+    """
+    cfg, ids = p.cfg, p.ids
+    dt_ctrl = p.dt * p.substeps
+    ob, cup = jnp.asarray(ids["obj_body"]), ids["cup_body"]
+    p_tool = ph.xpos[cup]
+    R_cup = _quat_to_mat(ph.xquat[cup])
+    rel = ph.xpos[ob] - p_tool  # (n, 3)
+    speed = jnp.linalg.norm(rel - tick.rel_prev, axis=-1) / dt_ctrl
+    aligned = ph.cup_normal @ R_cup[:, 2] >= math.cos(math.radians(cfg.align_max_deg))
+    ok = (ph.cup_dist < cfg.seal_dist) & aligned & (speed < cfg.rel_speed_max)
+    k = jnp.argmin(jnp.where(ok, ph.cup_dist, jnp.inf)).astype(jnp.int32)
+    attach = vacuum & (tick.attached < 0) & jnp.any(ok) & ~unstable
+    relpos = R_cup.T @ rel[k]
+    relquat = _quat_mul(_quat_conj(ph.xquat[cup]), ph.xquat[ob[k]])
+    row = tick.eq_data[k].at[0:3].set(0.0).at[3:6].set(relpos).at[6:10].set(relquat)
+    eq_data = jnp.where(attach, tick.eq_data.at[k].set(row), tick.eq_data)
+    attached = jnp.where(vacuum, jnp.where(attach, k, tick.attached), -1)
+
+    m, t = tick.metrics, ph.time
+    bin_x = p.bin_start[0] + ph.qpos[ids["bin_qpos"][0]]
+    t_enter = jnp.where(jnp.isinf(m.t_enter) & (jnp.abs(bin_x) <= scene.PICK_HALF_X), t, m.t_enter)
+    a = jnp.maximum(attached, 0)
+    lifted = (attached >= 0) & (ph.xpos[ob][a, 2] - p.obj_radius[a] > p.rim_z + cfg.lift_clearance)
+    lift_since = jnp.where(lifted, jnp.minimum(tick.lift_since, t), jnp.inf)
+    new_success = lifted & (t - lift_since >= cfg.hold_time - 1e-6) & ~m.success & ~unstable
+    d_env = robot_env_distance(p, ph.geom_xpos, ph.geom_xmat)
+    hit = (d_env < -cfg.collision_tol) & ~m.collision & ~unstable
+    qd = ph.qvel[np.array(ids["arm_dof"])]
+    t_start = jnp.where(jnp.isinf(tick.t_robot_start) & (jnp.max(jnp.abs(qd)) > 0.05), t, tick.t_robot_start)
+    m = Metrics(success=m.success | new_success, t_lift=jnp.where(new_success, lift_since, m.t_lift),
+                t_enter=t_enter, collision=m.collision | hit, t_collision=jnp.where(hit, t, m.t_collision),
+                picked=jnp.where(new_success, attached, m.picked), unstable=m.unstable | unstable,
+                min_env_dist=jnp.minimum(m.min_env_dist, jnp.where(unstable, jnp.inf, d_env)))
+    return tick.replace(attached=attached, eq_data=eq_data, rel_prev=rel, lift_since=lift_since,
+                        t_robot_start=t_start, metrics=m)
+
+
+def _quat_to_mat(q):
+    w, x, y, z = q
+    return jnp.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def arm_ctrl(p: Params, cmd: Command) -> jax.Array:
+    """Servo inputs (7,): ctrl = kp q* + kv qd* (the actuators add -kp q - kv qd)."""
+    return p.kp * jnp.clip(cmd.q, p.q_min, p.q_max) + p.kv * cmd.qd
+
+
+# ----------------------------------------------------------------------------------------- MJX back end
+
+
+@flax.struct.dataclass
+class EnvState:
+    data: object  # mjx.Data
+    tick: Tick
+    vacuum: jax.Array  # () bool, last command
+
+
+def _physics_mjx(p: Params, d) -> Physics:
+    ids = p.ids
+    con = d._impl.contact
+    cup, og = ids["cup_geom"], jnp.asarray(ids["obj_geom"])
+    g0, g1 = con.geom[:, 0], con.geom[:, 1]
+    pair = ((g0[None] == cup) & (g1[None] == og[:, None])) | ((g1[None] == cup) & (g0[None] == og[:, None]))
+    dist = jnp.where(pair, con.dist[None], jnp.inf)  # (n, ncon)
+    j = jnp.argmin(dist, axis=1)
+    sign = jnp.where(g0[j] == cup, 1.0, -1.0)
+    normal = con.frame[j, 0, :] * sign[:, None]
+    a = ids["force_adr"]
+    return Physics(time=d.time, qpos=d.qpos, qvel=d.qvel, geom_xpos=d.geom_xpos, geom_xmat=d.geom_xmat,
+                   xpos=d.xpos, xquat=d.xquat, cup_dist=jnp.min(dist, axis=1), cup_normal=normal,
+                   force=d.sensordata[a:a + 3])
+
+
+def initial_qpos(p: Params, key: jax.Array):
+    """qpos (nq,) of a new episode (a random settled layout shifted with the bin to its start x), the start x
+    and the key for the motion plan. Shared by both back ends so that one key gives one episode."""
+    k_layout, k_x, k_plan = jax.random.split(key, 3)
+    ids = p.ids
+    qpos = p.layouts[jax.random.randint(k_layout, (), 0, p.layouts.shape[0])]
+    x0 = start_x(p, k_x)
+    shift = x0 - p.bin_start[0]
+    qpos = qpos.at[ids["bin_qpos"][0]].add(shift)
+    qpos = qpos.at[np.array(ids["obj_qpos"])].add(shift)
+    return qpos, x0, k_plan
+
+
+def reset(p: Params, key: jax.Array) -> EnvState:
+    """A fresh episode: a random settled layout, the bin at its start, the arm at robot.Q_HOME."""
+    from mujoco import mjx
+
+    ids = p.ids
+    qpos, x0, k_plan = initial_qpos(p, key)
+    d = mjx.make_data(p.mx)
+    d = d.replace(qpos=qpos, ctrl=d.ctrl.at[:7].set(p.kp * jnp.asarray(robot.Q_HOME)))
+    d = mjx.forward(p.mx, d)
+    tick = init_tick(p, k_plan, x0)
+    ph = _physics_mjx(p, d)
+    tick = tick.replace(rel_prev=ph.xpos[np.array(ids["obj_body"])] - ph.xpos[ids["cup_body"]])
+    return EnvState(data=d, tick=tick, vacuum=jnp.bool_(False))
+
+
+def step(p: Params, state: EnvState, cmd: Command) -> EnvState:
+    """One control tick: servo targets and bin velocity, `substeps` physics steps, suction and metrics.
+
+    An episode whose physics turns non-finite keeps its previous data (frozen) and is flagged unstable.
+    """
+    from mujoco import mjx
+
+    ids, tick, d0 = p.ids, state.tick, state.data
+    bin_xy = p.bin_start + d0.qpos[np.array(ids["bin_qpos"])]
+    v_bin = bin_velocity(p, tick, d0.time, bin_xy)
+    welds = np.array(ids["weld"])
+    eq_active = jnp.zeros_like(d0.eq_active).at[welds].set(jnp.arange(len(welds)) == tick.attached)
+    d = d0.replace(ctrl=jnp.concatenate([arm_ctrl(p, cmd), v_bin]), eq_active=eq_active)
+    mx = p.mx.replace(eq_data=jnp.asarray(p.mx.eq_data).at[welds].set(tick.eq_data))
+    d = jax.lax.fori_loop(0, p.substeps, lambda _, d: mjx.step(mx, d), d)
+    bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)) & (jnp.max(jnp.abs(d.qvel)) < 1e3))
+    bad = bad | tick.metrics.unstable
+    d = jax.tree_util.tree_map(lambda new, old: jnp.where(bad, old, new), d, d0)
+    tick = post_tick(p, tick, _physics_mjx(p, d), jnp.asarray(cmd.vacuum, bool), bad)
+    return EnvState(data=d, tick=tick, vacuum=jnp.asarray(cmd.vacuum, bool))
+
+
+def observe(p: Params, state: EnvState) -> dict:
+    """Plain arrays for the controller: q, qd (7,), contact_force () along the tool axis (N, + = pressing),
+    bin_pose (3,) x, y, yaw, bin_vel (3,), time (), vacuum (), attached () int."""
+    d, ids = state.data, p.ids
+    xy = p.bin_start + d.qpos[np.array(ids["bin_qpos"])]
+    vxy = d.qvel[np.array(ids["bin_dof"])]
+    return dict(q=d.qpos[np.array(ids["arm_qpos"])], qd=d.qvel[np.array(ids["arm_dof"])],
+                contact_force=d.sensordata[ids["force_adr"] + 2], bin_pose=jnp.array([xy[0], xy[1], 0.0]),
+                bin_vel=jnp.array([vxy[0], vxy[1], 0.0]), time=d.time, vacuum=state.vacuum,
+                attached=state.tick.attached)
+
+
+class MjxEnv:
+    """MJX back end. reset/step/observe are pure (close over the params); jit and vmap them."""
+
+    backend = "mjx"
+
+    def __init__(self, sc: scene.Scene, cfg: EnvConfig = EnvConfig(), impl: str = "jax"):
+        from mujoco import mjx
+
+        self.scene = sc
+        self.params = make_params(sc, cfg, mjx.put_model(sc.model, impl=impl))
+
+    def reset(self, key):
+        return reset(self.params, key)
+
+    def step(self, state, cmd):
+        return step(self.params, state, cmd)
+
+    def observe(self, state):
+        return observe(self.params, state)
+
+    def reset_batch(self, keys):
+        """keys (B, 2) -> batched EnvState (jitted, vmapped)."""
+        if not hasattr(self, "_reset_b"):
+            self._reset_b = jax.jit(jax.vmap(self.reset))
+        return self._reset_b(keys)
+
+    def step_batch(self, state, cmd):
+        """Batched EnvState and Command (leading axis B) -> next EnvState (jitted, vmapped)."""
+        if not hasattr(self, "_step_b"):
+            self._step_b = jax.jit(jax.vmap(self.step))
+        return self._step_b(state, cmd)
+
+    def observe_batch(self, state):
+        return jax.vmap(self.observe)(state)
+
+    def metrics(self, state) -> Metrics:
+        return state.tick.metrics
+
+    def object_positions(self, state) -> jax.Array:
+        """(B, n_obj, 3) world object centres (privileged; for tests and scripted controllers)."""
+        return state.data.xpos[:, np.array(self.params.ids["obj_body"])]
+
+
+def make_env(scenario: scene.Scenario, backend: str = "mjx", cfg: EnvConfig = EnvConfig(), **kw):
+    """The environment of a scenario on "mjx" (batched JAX; GPU) or "cpu" (C MuJoCo, threads)."""
+    if backend not in ("mjx", "cpu"):
+        raise ValueError(f"backend must be 'mjx' or 'cpu', got {backend!r}")
+    sc = scene.build_scene(scenario)
+    if backend == "mjx":
+        return MjxEnv(sc, cfg, **kw)
+    from dbpf_jax.sim_cpu import CpuEnv
+
+    return CpuEnv(sc, cfg, **kw)
+
+
+def stack_params(params: list[Params]) -> tuple[Params, Params]:
+    """Batch the params of several scenarios of equal structure (same object count and shapes).
+
+    Returns (params_batch, in_axes): fields that differ get a leading batch axis and in_axes 0, equal ones are
+    shared (None), as MuJoCo Playground's randomisation does. Use
+    jax.vmap(step, in_axes=(in_axes, 0, 0))(params_batch, states, commands).
+    """
+    base = params[0]
+    for q in params[1:]:
+        if jax.tree_util.tree_structure(q) != jax.tree_util.tree_structure(base):
+            raise ValueError("stack_params: scenarios differ in model structure (object count or shapes)")
+    leaves = [jax.tree_util.tree_leaves(q) for q in params]
+    out, axes = [], []
+    for i, x in enumerate(leaves[0]):
+        same = all(np.shape(lv[i]) == np.shape(x) and np.array_equal(np.asarray(lv[i]), np.asarray(x))
+                   for lv in leaves[1:])
+        out.append(x if same else jnp.stack([lv[i] for lv in leaves]))
+        axes.append(None if same else 0)
+    treedef = jax.tree_util.tree_structure(base)
+    return jax.tree_util.tree_unflatten(treedef, out), jax.tree_util.tree_unflatten(treedef, axes)
+
+
+# ----------------------------------------------------------------------------------------- scripted picker
+
+
+def _ik_step(panda, q, p_d, R_d, damping: float = 0.05, gain: float = 1.0):
+    """One damped-least-squares IK step toward the tool pose (p_d (3,), R_d (3, 3)) from q (7,)."""
+    T = robot.tool_pose(panda, q)
+    e_p = p_d - T[:3, 3]
+    e_r = 0.5 * jnp.sum(jnp.cross(T[:3, :3].T, R_d.T), axis=0)
+    e = gain * jnp.concatenate([e_p, e_r])
+    J = robot.jacobian(panda, q)
+    dq = J.T @ jnp.linalg.solve(J @ J.T + damping**2 * jnp.eye(6), e)
+    return robot.clip_to_limits(panda, q + dq)
+
+
+def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float = 0.12, speed: float = 0.1,
+                  on_tick=None):
+    """A straight-line test controller: hover above object `target`, descend onto its top with the vacuum on,
+    lift clear of the rim. Works on both back ends; returns the final state.
+
+    Args:
+        env: MjxEnv or CpuEnv. keys: (B, 2) episode keys. n_ticks: control ticks (50 Hz).
+        hover: start height above the object's top (m). speed: Cartesian speed of the descent and lift (m/s).
+        on_tick: optional callback(tick_index, state).
+    """
+    panda = robot.load_panda(env.scene.scenario.tool)
+    step_ik = jax.jit(jax.vmap(lambda q, p, R: _ik_step(panda, q, p, R), in_axes=(0, 0, None)))
+    fk = jax.jit(jax.vmap(lambda q: robot.tool_pose(panda, q)))
+    R_down = jnp.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # tool z points down
+    state = env.reset_batch(keys)
+    B = len(keys)
+    half_z = float(env.scene.objects[target]["half"][2])
+    rim = float(scene.BIN_Z + env.scene.scenario.bin_size[2])
+    q_cmd = jnp.tile(jnp.asarray(robot.Q_HOME, jnp.float32), (B, 1))
+    dt = env.params.dt * env.params.substeps
+    z_off = np.full(B, hover)  # height of the cup above the object's top
+    phase = np.zeros(B, int)  # 0 approach/hover, 1 descend, 2 lift
+    for t in range(n_ticks):
+        obs = env.observe_batch(state)
+        p_obj = np.asarray(env.object_positions(state))[:, target]
+        attached = np.asarray(obs["attached"]) >= 0
+        T = np.asarray(fk(q_cmd))
+        above = np.linalg.norm(T[:, :2, 3] - p_obj[:, :2], axis=1) < 0.01
+        phase = np.where((phase == 0) & above & (t > 40), 1, phase)
+        phase = np.where(attached, 2, phase)
+        z_off = np.where(phase == 1, np.maximum(z_off - speed * dt, -0.01), z_off)
+        p_d = p_obj + np.array([0, 0, half_z])[None] + z_off[:, None] * np.array([0, 0, 1.0])
+        lift_z = np.minimum(T[:, 2, 3] + 2 * speed * dt, rim + 0.25)
+        p_d[:, 2] = np.where(phase == 2, lift_z, p_d[:, 2])
+        p_d[:, :2] = np.where((phase == 2)[:, None], T[:, :2, 3], p_d[:, :2])
+        q_new = step_ik(q_cmd, jnp.asarray(p_d, jnp.float32), R_down)
+        if t < 40:  # ease in from the home pose
+            q_new = q_cmd + (q_new - q_cmd) * 0.25
+        cmd = Command(q=q_new, qd=(q_new - q_cmd) / dt, vacuum=jnp.asarray(phase >= 1))
+        q_cmd = q_new
+        state = env.step_batch(state, cmd)
+        if on_tick is not None:
+            on_tick(t, state)
+    return state

@@ -1,0 +1,166 @@
+"""C MuJoCo back end of the environment: the same model, motion profiles, suction rule and metrics as the MJX
+back end (sim.py), with a batch of MjData stepped by a thread pool (mj_step releases the GIL).
+
+The per-tick decisions run through the same jitted functions as on MJX (sim.bin_velocity, sim.post_tick), vmapped
+over the batch; only the physics differs. Each episode owns a copy of the MjModel because the weld's relative
+pose (eq_data) is a model field.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import copy
+import os
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from dbpf_jax import robot, scene
+from dbpf_jax.sim import (Command, EnvConfig, Metrics, Physics, Tick, arm_ctrl, bin_velocity, init_tick,
+                          initial_qpos, make_params, post_tick)
+
+
+@flax.struct.dataclass
+class CpuState:
+    """Batched host state. `datas`/`models` are per-episode C MuJoCo objects (not a pytree leaf); `tick` holds
+    (B, ...) arrays. step() advances the MjData in place and returns a new CpuState."""
+
+    tick: Tick
+    vacuum: np.ndarray  # (B,) bool
+    datas: tuple = flax.struct.field(pytree_node=False, default=())
+    models: tuple = flax.struct.field(pytree_node=False, default=())
+
+
+class CpuEnv:
+    """reset_batch(keys) / step_batch(state, cmd) / observe_batch(state), and single-episode reset/step/observe
+    (a batch of one), with the interface of sim.MjxEnv."""
+
+    backend = "cpu"
+
+    def __init__(self, sc: scene.Scene, cfg: EnvConfig = EnvConfig(), threads: int | None = None):
+        self.scene = sc
+        self.params = p = make_params(sc, cfg)
+        self.ids = sc.ids
+        self._pool = concurrent.futures.ThreadPoolExecutor(threads or min(8, os.cpu_count() or 1))
+        self._pre = jax.jit(jax.vmap(self._pre_one))
+        self._post = jax.jit(jax.vmap(lambda t, ph, v, bad: post_tick(p, t, ph, v, bad)))
+        self._init = jax.jit(jax.vmap(lambda k: self._init_one(k)))
+        self._welds = np.asarray(sc.ids["weld"])
+
+    # -- jitted pieces shared with the MJX back end
+    def _init_one(self, key):
+        qpos, x0, k_plan = initial_qpos(self.params, key)
+        return qpos, init_tick(self.params, k_plan, x0)
+
+    def _pre_one(self, tick, time, bin_xy, cmd):
+        p = self.params
+        ctrl = jnp.concatenate([arm_ctrl(p, cmd), bin_velocity(p, tick, time, bin_xy)])
+        n = len(p.ids["weld"])
+        return ctrl, jnp.arange(n) == tick.attached
+
+    # -- physics
+    def _physics(self, d: mujoco.MjData) -> dict:
+        ids = self.ids
+        og = ids["obj_geom"]
+        n = len(og)
+        dist = np.full(n, np.inf)
+        normal = np.zeros((n, 3))
+        if d.ncon:
+            g = d.contact.geom[: d.ncon]
+            for c in np.nonzero((g == ids["cup_geom"]).any(1))[0]:
+                other = g[c, 1] if g[c, 0] == ids["cup_geom"] else g[c, 0]
+                k = np.nonzero(og == other)[0]
+                if len(k) and d.contact.dist[c] < dist[k[0]]:
+                    dist[k[0]] = d.contact.dist[c]
+                    sign = 1.0 if g[c, 0] == ids["cup_geom"] else -1.0
+                    normal[k[0]] = sign * d.contact.frame[c, :3]
+        a = ids["force_adr"]
+        return dict(time=d.time, qpos=d.qpos.copy(), qvel=d.qvel.copy(), geom_xpos=d.geom_xpos.copy(),
+                    geom_xmat=d.geom_xmat.reshape(-1, 3, 3).copy(), xpos=d.xpos.copy(), xquat=d.xquat.copy(),
+                    cup_dist=dist, cup_normal=normal, force=d.sensordata[a:a + 3].copy())
+
+    def _batch_physics(self, datas) -> Physics:
+        rows = [self._physics(d) for d in datas]
+        return Physics(**{k: np.stack([r[k] for r in rows]).astype(np.float32) for k in rows[0]})
+
+    def _advance(self, i, m, d, ctrl, eq_active, eq_rows):
+        m.eq_data[self._welds] = eq_rows
+        d.ctrl[:] = ctrl
+        d.eq_active[self._welds] = eq_active
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        backup = np.empty(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, backup, spec)
+        for _ in range(self.params.substeps):
+            mujoco.mj_step(m, d)
+        bad = not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)) and np.abs(d.qvel).max() < 1e3)
+        if bad:
+            mujoco.mj_setState(m, d, backup, spec)
+            mujoco.mj_forward(m, d)
+        return bad
+
+    # -- interface
+    def reset_batch(self, keys) -> CpuState:
+        keys = jnp.asarray(keys)
+        qpos, tick = self._init(keys)
+        qpos = np.asarray(qpos, np.float64)
+        kp = np.asarray(self.params.kp)
+        models, datas = [], []
+        for b in range(len(qpos)):
+            m = copy.copy(self.scene.model)
+            d = mujoco.MjData(m)
+            d.qpos[:] = qpos[b]
+            d.ctrl[:7] = kp * np.asarray(robot.Q_HOME)
+            mujoco.mj_forward(m, d)
+            models.append(m)
+            datas.append(d)
+        ph = self._batch_physics(datas)
+        ob, cup = np.asarray(self.ids["obj_body"]), self.ids["cup_body"]
+        tick = tick.replace(rel_prev=jnp.asarray(ph.xpos[:, ob] - ph.xpos[:, cup][:, None]))
+        return CpuState(tick=tick, vacuum=np.zeros(len(datas), bool), datas=tuple(datas), models=tuple(models))
+
+    def step_batch(self, state: CpuState, cmd: Command) -> CpuState:
+        datas, models = state.datas, state.models
+        bq = np.asarray(self.ids["bin_qpos"])
+        time = np.array([d.time for d in datas], np.float32)
+        bin_xy = np.asarray(self.params.bin_start) + np.stack([d.qpos[bq] for d in datas])
+        ctrl, eq_active = self._pre(state.tick, time, bin_xy.astype(np.float32), cmd)
+        ctrl, eq_active = np.asarray(ctrl, np.float64), np.asarray(eq_active)
+        eq_rows = np.asarray(state.tick.eq_data, np.float64)
+        futs = [self._pool.submit(self._advance, i, models[i], datas[i], ctrl[i], eq_active[i], eq_rows[i])
+                for i in range(len(datas))]
+        bad = np.array([f.result() for f in futs]) | np.asarray(state.tick.metrics.unstable)
+        vacuum = np.asarray(cmd.vacuum, bool)
+        tick = self._post(state.tick, self._batch_physics(datas), vacuum, bad)
+        return CpuState(tick=tick, vacuum=vacuum, datas=datas, models=models)
+
+    def observe_batch(self, state: CpuState) -> dict:
+        ids = self.ids
+        aq, ad, bq, bd = (np.asarray(ids[k]) for k in ("arm_qpos", "arm_dof", "bin_qpos", "bin_dof"))
+        xy = np.asarray(self.params.bin_start) + np.stack([d.qpos[bq] for d in state.datas])
+        v = np.stack([d.qvel[bd] for d in state.datas])
+        z = np.zeros((len(xy), 1))
+        return dict(q=np.stack([d.qpos[aq] for d in state.datas]), qd=np.stack([d.qvel[ad] for d in state.datas]),
+                    contact_force=np.array([d.sensordata[ids["force_adr"] + 2] for d in state.datas]),
+                    bin_pose=np.concatenate([xy, z], 1), bin_vel=np.concatenate([v, z], 1),
+                    time=np.array([d.time for d in state.datas]), vacuum=state.vacuum,
+                    attached=np.asarray(state.tick.attached))
+
+    def metrics(self, state: CpuState) -> Metrics:
+        return state.tick.metrics
+
+    def reset(self, key) -> CpuState:
+        return self.reset_batch(jnp.asarray(key)[None])
+
+    def step(self, state: CpuState, cmd: Command) -> CpuState:
+        return self.step_batch(state, jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], cmd))
+
+    def observe(self, state: CpuState) -> dict:
+        return {k: v[0] for k, v in self.observe_batch(state).items()}
+
+    def object_positions(self, state: CpuState) -> np.ndarray:
+        """(B, n_obj, 3) world object centres (privileged; for tests and scripted controllers)."""
+        ob = np.asarray(self.ids["obj_body"])
+        return np.stack([d.xpos[ob] for d in state.datas])
