@@ -1,0 +1,193 @@
+"""The jitted DBPF motion controller: MPPI over the DBPF costs, one 50 Hz tick at a time.
+
+`make_controller(cfg, params) -> (init, step)` in the brax style: the robot model and the static scene are closed
+over, `step(ctrl_state, obs) -> (ctrl_state, command)` is pure, jittable and vmappable over episodes. The paper
+executes the first point q_1 of the optimised trajectory (Section III-D); here it is projected into the Franka
+limits (position, velocity, and acceleration from the current state over one tick) whatever the samples were,
+and a non-finite observation or solution turns into a safe stop (decelerate within limits), flagged in the
+command. The command never holds NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dbpf_jax import collision, costs, mppi
+from dbpf_jax.costs import CostWeights
+from dbpf_jax.robot import Panda
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """Static controller settings; defaults reproduce STORM's (K=500, H=30, 0.02 -> 0.2 s, max_acc 5).
+
+    Attributes:
+        mppi: the optimiser's settings; mppi.dt_first is also the control period (50 Hz).
+        max_acc: bound of the sampled joint accelerations (rad/s^2), also capped at 95 % of the Franka limits.
+        brake: fraction of the Franka acceleration limit assumed when braking before a position limit.
+    """
+
+    mppi: mppi.MPPIConfig = mppi.MPPIConfig()
+    max_acc: float = 5.0
+    brake: float = 0.5
+
+    @property
+    def dt_ctrl(self) -> float:
+        return self.mppi.dt_first
+
+    def __post_init__(self):
+        if self.max_acc <= 0:
+            raise ValueError(f"ControllerConfig.max_acc must be > 0 rad/s^2, got {self.max_acc}")
+        if not 0 < self.brake <= 1:
+            raise ValueError(f"ControllerConfig.brake must be in (0, 1], got {self.brake}")
+
+
+@flax.struct.dataclass
+class ControllerParams:
+    """What the controller closes over: the robot, the static scene (world frame), the bin model."""
+
+    panda: Panda
+    static: collision.Cuboids  # fixed obstacles in the world frame
+    bin_cuboids: collision.Cuboids  # the bin's five cuboids in the bin frame
+    bin_z: jax.Array  # height of the bin frame origin (floor underside) in the world (m)
+
+
+def make_params(panda: Panda, bin_size, bin_z: float, static_centres=np.zeros((0, 3)),
+                static_halves=np.zeros((0, 3)), static_rotations=None) -> ControllerParams:
+    """Host-side constructor: static cuboids (N, 3), (N, 3), (N, 3, 3) in the world; bin size name or (l, w, h)."""
+    return ControllerParams(panda=panda, static=collision.make_cuboids(static_centres, static_halves,
+                                                                       static_rotations),
+                            bin_cuboids=collision.bin_local(bin_size), bin_z=jnp.asarray(bin_z, jnp.float32))
+
+
+@flax.struct.dataclass
+class Observation:
+    """One tick's inputs.
+
+    q, qd: (7,) measured joint state. T_target: (4, 4) target tool pose s_tar (world).
+    v_bin: (3,) bin velocity (world). bin_pose: (3,) planar bin pose (x, y, yaw). weights: the cost weights.
+    alpha_v: approach speed of Eq. 10 (m/s) along the target's z axis.
+    """
+
+    q: jax.Array
+    qd: jax.Array
+    T_target: jax.Array
+    v_bin: jax.Array
+    bin_pose: jax.Array
+    weights: CostWeights
+    alpha_v: jax.Array
+
+
+def make_observation(q, qd, T_target, v_bin=(0.0, 0.0, 0.0), bin_pose=(10.0, 0.0, 0.0), weights=None,
+                     alpha_v=0.0) -> Observation:
+    """Host-side constructor with shape checks (the default bin pose parks the bin far away)."""
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    obs = Observation(q=f(q), qd=f(qd), T_target=f(T_target), v_bin=f(v_bin), bin_pose=f(bin_pose),
+                      weights=weights if weights is not None else CostWeights.default(), alpha_v=f(alpha_v))
+    for name, shape in (("q", (7,)), ("qd", (7,)), ("T_target", (4, 4)), ("v_bin", (3,)), ("bin_pose", (3,)),
+                        ("alpha_v", ())):
+        if getattr(obs, name).shape != shape:
+            raise ValueError(f"Observation.{name} must have shape {shape}, got {getattr(obs, name).shape}")
+    return obs
+
+
+@flax.struct.dataclass
+class CtrlState:
+    """mppi: optimiser state (mean (H, 7), key); q_cmd, qd_cmd: (7,) last command; tick: int32 counter."""
+
+    mppi: mppi.MPPIState
+    q_cmd: jax.Array
+    qd_cmd: jax.Array
+    tick: jax.Array
+
+
+@flax.struct.dataclass
+class Command:
+    """q, qd: (7,) targets for the next tick. safe_stop: bool, the solution or observation was not finite.
+
+    cost: (5,) terms of the mean trajectory summed over the horizon, in costs.TERMS order.
+    d_static, d_dynamic, d_self: smallest distances (m) along the mean trajectory.
+    n_bad: number of samples with a non-finite cost.
+    """
+
+    q: jax.Array
+    qd: jax.Array
+    safe_stop: jax.Array
+    cost: jax.Array
+    d_static: jax.Array
+    d_dynamic: jax.Array
+    d_self: jax.Array
+    n_bad: jax.Array
+
+
+def project_command(panda: Panda, q: jax.Array, qd: jax.Array, qd_des: jax.Array, dt: float,
+                    brake: float = 0.5) -> tuple[jax.Array, jax.Array]:
+    """Joint targets (q', qd') one tick ahead that respect the Franka limits, as close to qd_des as they allow.
+
+    qd' lies within the velocity limits, within what still lets the joint stop before its position limit at
+    `brake` times its acceleration limit, and within qd +- qdd_max dt; q' = clip(q + qd' dt) (Eq. 6).
+    All arrays (7,).
+    """
+    a = brake * panda.qdd_max
+    room_hi = jnp.maximum(panda.q_max - q, 0.0)
+    room_lo = jnp.maximum(q - panda.q_min, 0.0)
+    stop = lambda d: a * (jnp.sqrt((0.5 * dt) ** 2 + 2.0 * d / a) - 0.5 * dt)  # noqa: E731  v dt + v^2/2a <= d
+    v_hi = jnp.minimum(panda.qd_max, stop(room_hi))
+    v_lo = jnp.maximum(-panda.qd_max, -stop(room_lo))
+    v = jnp.clip(qd_des, v_lo, v_hi)
+    v = jnp.clip(v, qd - panda.qdd_max * dt, qd + panda.qdd_max * dt)
+    return jnp.clip(q + v * dt, panda.q_min, panda.q_max), v
+
+
+def make_controller(cfg: ControllerConfig, params: ControllerParams):
+    """Build the pure (init, step) pair.
+
+    Returns:
+        init(q (7,), key) -> CtrlState; step(CtrlState, Observation) -> (CtrlState, Command).
+    """
+    panda = params.panda
+    mcfg = cfg.mppi
+    dt = cfg.dt_ctrl
+    u_max = jnp.minimum(cfg.max_acc, 0.95 * panda.qdd_max)
+
+    def init(q: jax.Array, key: jax.Array) -> CtrlState:
+        q = jnp.asarray(q, jnp.float32)
+        return CtrlState(mppi=mppi.init(7, mcfg, key), q_cmd=q, qd_cmd=jnp.zeros_like(q),
+                         tick=jnp.zeros((), jnp.int32))
+
+    def step(state: CtrlState, obs: Observation) -> tuple[CtrlState, Command]:
+        obs_ok = jnp.all(jnp.isfinite(obs.q)) & jnp.all(jnp.isfinite(obs.qd))
+        q = jnp.where(obs_ok, obs.q, state.q_cmd)
+        qd = jnp.where(obs_ok, obs.qd, state.qd_cmd)
+        inputs_ok = (jnp.all(jnp.isfinite(obs.T_target)) & jnp.all(jnp.isfinite(obs.v_bin))
+                     & jnp.all(jnp.isfinite(obs.bin_pose)) & jnp.isfinite(obs.alpha_v))
+        # Non-finite task inputs: plan against harmless stand-ins, then stop (flagged) below.
+        T_target = jnp.where(inputs_ok, obs.T_target, jnp.eye(4))
+        v_bin = jnp.where(inputs_ok, obs.v_bin, 0.0)
+        bin_pose = jnp.where(inputs_ok, obs.bin_pose, jnp.array([10.0, 0.0, 0.0]))
+        alpha_v = jnp.where(inputs_ok, obs.alpha_v, 0.0)
+
+        def cost_fn(roll: mppi.Rollout):
+            return costs.stage_costs(panda, params.static, params.bin_cuboids, params.bin_z, roll.q, roll.qd,
+                                     roll.qdd, roll.t, T_target, bin_pose, v_bin, alpha_v, obs.weights)
+
+        ms, sample_costs, aux = mppi.iterate(state.mppi, q, qd, cost_fn, mcfg, -u_max, u_max)
+        n_bad = jnp.sum(~jnp.all(jnp.isfinite(sample_costs), axis=-1))
+        mean_ok = jnp.all(jnp.isfinite(ms.mean))
+        safe_stop = ~(obs_ok & inputs_ok & mean_ok)
+        qd_des = jnp.where(safe_stop, 0.0, qd + jnp.where(mean_ok, ms.mean[0], 0.0) * dt)
+        q_cmd, qd_cmd = project_command(panda, q, qd, qd_des, dt, cfg.brake)
+        ms = ms.replace(mean=jnp.where(mean_ok & ~safe_stop, ms.mean, 0.0))
+        ms = mppi.shift(ms)
+        cmd = Command(q=q_cmd, qd=qd_cmd, safe_stop=safe_stop,
+                      cost=jnp.stack([jnp.sum(aux[k]) for k in costs.TERMS]),
+                      d_static=jnp.min(aux["d_static"]), d_dynamic=jnp.min(aux["d_dynamic"]),
+                      d_self=jnp.min(aux["d_self"]), n_bad=n_bad)
+        return CtrlState(mppi=ms, q_cmd=q_cmd, qd_cmd=qd_cmd, tick=state.tick + 1), cmd
+
+    return init, step

@@ -1,0 +1,242 @@
+"""DBPF rollout costs (Section III-D, Eq. 5 and 8-15): one small pure function per term.
+
+Every weight and threshold is an array inside `CostWeights`, so a term is switched off by weight 0 and task modes
+or ablations change values, never shapes (no recompilation). All functions broadcast over leading axes, e.g. the
+(K, H) samples x horizon steps of an MPPI rollout.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dbpf_jax import collision
+from dbpf_jax.robot import Panda
+
+
+@flax.struct.dataclass
+class CostWeights:
+    """Weights and thresholds of the rollout costs (all arrays; defaults follow STORM and the paper's fork).
+
+    pose_rot, pose_pos: alpha_1, alpha_2 of Eq. 8 (STORM orientation 15, position 100).
+    vel: weight of velocity matching, Eq. 11 (the authors' fork: 5).
+    bounds: soft joint position/velocity/acceleration bounds, Eq. 5 (STORM 1000).
+    env: environment collision, Eq. 14 (STORM 5000); phi_static, phi_dynamic: phi_1, phi_2 of Eq. 14.
+    eps_env: env-collision threshold (STORM's activation distance 0.05 m).
+    self_col, eps_self: self-collision weight and threshold, Eq. 15.
+    predict: 1 places the bin (and the target it carries) at its predicted pose x + v_bin t for every horizon
+        step; 0 keeps both where they were observed (the paper's formulation).
+    """
+
+    pose_rot: jax.Array = 15.0
+    pose_pos: jax.Array = 100.0
+    vel: jax.Array = 5.0
+    bounds: jax.Array = 1000.0
+    env: jax.Array = 5000.0
+    phi_static: jax.Array = 1.0
+    phi_dynamic: jax.Array = 1.0
+    eps_env: jax.Array = 0.05
+    self_col: jax.Array = 5000.0
+    eps_self: jax.Array = 0.01
+    predict: jax.Array = 1.0
+
+    @classmethod
+    def default(cls, **overrides) -> "CostWeights":
+        """Float32 array leaves, with any field overridden by keyword."""
+        vals = {f: getattr(cls(), f) for f in cls.__dataclass_fields__}
+        unknown = set(overrides) - set(vals)
+        if unknown:
+            raise ValueError(f"unknown CostWeights fields {sorted(unknown)}; allowed: {sorted(vals)}")
+        vals.update(overrides)
+        return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
+
+
+# ----------------------------------------------------------------------------------------- kinematics
+
+
+@flax.struct.dataclass
+class ArmState:
+    """Task-space quantities of a batch of joint states, as coordinate arrays with the batch axes (...) last.
+
+    R_tool: (3, 3, ...) tool rotation; p_tool: (3, ...) tool position; v_tool: (3, ...) J_lin(q) qd;
+    spheres: (3, S, ...) world sphere centres.
+    """
+
+    R_tool: jax.Array
+    p_tool: jax.Array
+    v_tool: jax.Array
+    spheres: jax.Array
+
+
+def _rotate(R: jax.Array, M: jax.Array) -> jax.Array:
+    """R @ M for R (3, 3, N) and a small M (3, 3): three broadcast multiply-adds (no batched dot)."""
+    return sum(R[:, c, None, :] * M[c, :, None] for c in range(3))
+
+
+def _apply(R: jax.Array, v: jax.Array) -> jax.Array:
+    """R @ v for R (3, 3, N) and v (3,) or (3, N)."""
+    v = v if v.ndim == 2 else v[:, None]
+    return sum(R[:, c, :] * v[c] for c in range(3))
+
+
+def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
+    """Forward kinematics, tool velocity J_lin(q) qd and sphere centres, batch axes last.
+
+    The joint chain is a `lax.scan` over the 7 joints whose carry is the link frame as arrays (3, 3, N) and
+    (3, N): each joint is a handful of elementwise operations over all N states, and every link frame is
+    materialised once (an unrolled chain let XLA refuse the chain into every consumer, 10-30x slower on the CPU).
+
+    Args:
+        panda: the model; sphere_link must be sorted.
+        q, qd: (7, ...) joint positions and velocities (joint axis first).
+    """
+    shape = q.shape[1:]
+    qf, qdf = q.reshape(7, -1), qd.reshape(7, -1)  # (7, N)
+    n = qf.shape[1]
+    dtype = qf.dtype
+    R0 = jnp.broadcast_to(panda.T_world_base[:3, :3, None].astype(dtype), (3, 3, n))
+    p0 = jnp.broadcast_to(panda.T_world_base[:3, 3, None].astype(dtype), (3, n))
+
+    def joint(carry, x):
+        R, p = carry
+        Tj, u, c, s = x  # (4, 4), (3,), (N,), (N,)
+        p = _apply(R, Tj[:3, 3]) + p
+        RA = _rotate(R, Tj[:3, :3])
+        # Rodrigues: R_j = c I + s [u]x + (1 - c) u u^T, applied as RA @ R_j column by column
+        v = 1.0 - c
+        Rj = [[c + u[0] * u[0] * v, u[0] * u[1] * v - u[2] * s, u[0] * u[2] * v + u[1] * s],
+              [u[1] * u[0] * v + u[2] * s, c + u[1] * u[1] * v, u[1] * u[2] * v - u[0] * s],
+              [u[2] * u[0] * v - u[1] * s, u[2] * u[1] * v + u[0] * s, c + u[2] * u[2] * v]]
+        R = jnp.stack([sum(RA[:, k, :] * Rj[k][b] for k in range(3)) for b in range(3)], axis=1)
+        return (R, p), (R, p)
+
+    xs = (panda.T_parent_joint[:7].astype(dtype), panda.axis.astype(dtype), jnp.cos(qf), jnp.sin(qf))
+    (R7, p7), (Rs, ps) = jax.lax.scan(joint, (R0, p0), xs)  # Rs (7, 3, 3, N), ps (7, 3, N)
+    Tf, Tt = panda.T_parent_joint[7].astype(dtype), panda.T_flange_tool.astype(dtype)
+    R8, p8 = _rotate(R7, Tf[:3, :3]), _apply(R7, Tf[:3, 3]) + p7
+    R_tool, p_tool = _rotate(R8, Tt[:3, :3]), _apply(R8, Tt[:3, 3]) + p8
+    # J_lin qd = sum_i qd_i z_i x (p_tool - o_i), z_i = R_i u_i the world axis of joint i
+    z = jnp.einsum("jabn,jb->jan", Rs, panda.axis.astype(dtype))  # (7, 3, N)
+    r = p_tool[None] - ps  # (7, 3, N)
+    v_tool = jnp.sum(jnp.cross(z, r, axis=1) * qdf[:, None, :], axis=0)  # (3, N)
+    R_all = jnp.concatenate([R0[None], Rs, R8[None]])  # (9, 3, 3, N)
+    p_all = jnp.concatenate([p0[None], ps, p8[None]])  # (9, 3, N)
+    link = np.asarray(panda.sphere_link)
+    if np.any(np.diff(link) < 0):
+        raise ValueError("Panda.sphere_link must be sorted by link")
+    centres = panda.sphere_center.astype(dtype)
+    sph = []
+    for l in np.unique(link):  # per link: (3, m, N) for its m spheres
+        lo, hi = np.searchsorted(link, l), np.searchsorted(link, l, side="right")
+        C = centres[lo:hi]  # (m, 3)
+        sph.append(jnp.stack([sum(R_all[l, a, k][None] * C[:, k, None] for k in range(3)) + p_all[l, a][None]
+                              for a in range(3)]))
+    spheres = jnp.concatenate(sph, axis=1)  # (3, S, N)
+    return ArmState(R_tool=R_tool.reshape((3, 3) + shape), p_tool=p_tool.reshape((3,) + shape),
+                    v_tool=v_tool.reshape((3,) + shape), spheres=spheres.reshape((3, -1) + shape))
+
+
+# ----------------------------------------------------------------------------------------- terms
+# Coordinate (or joint, or sphere) axis first, batch axes (...) after it.
+
+
+def _col(v: jax.Array, ndim: int) -> jax.Array:
+    """(n,) -> (n, 1, ..., 1) to broadcast against (n, ...) with `ndim` batch axes."""
+    return jnp.reshape(v, (-1,) + (1,) * ndim)
+
+
+def pose_cost(R_tool: jax.Array, p_tool: jax.Array, R_target: jax.Array, p_target: jax.Array, w_rot: jax.Array,
+              w_pos: jax.Array) -> jax.Array:
+    """Eq. 9: f_pose = pd(FK(q), s_tar), pd of Eq. 8 with alpha_1 = w_rot, alpha_2 = w_pos (Frobenius norm).
+
+    ||R_g^T (d_a - d_b)|| = ||d_a - d_b|| since R_g is a rotation.
+
+    Args:
+        R_tool: (3, 3, ...); p_tool: (3, ...); R_target: (3, 3); p_target: (3, ...) broadcast against p_tool.
+    Returns:
+        (...).
+    """
+    rot2 = 0.0
+    for a in range(3):
+        for b in range(3):
+            m = sum(R_target[c, a] * R_tool[c, b] for c in range(3))  # (R_g^T R)_ab
+            rot2 = rot2 + ((1.0 if a == b else 0.0) - m) ** 2
+    d = p_tool - p_target
+    return w_rot * jnp.sqrt(rot2) + w_pos * jnp.sqrt(jnp.sum(d * d, axis=0))
+
+
+def reference_velocity(v_bin: jax.Array, T_world_target: jax.Array, alpha_v: jax.Array) -> jax.Array:
+    """Eq. 10: v_ref = v_sync + v_appr = v_bin + alpha_v N_z(s_tar), N_z the target's z axis. -> (3,)."""
+    return v_bin + alpha_v * T_world_target[:3, 2]
+
+
+def velocity_cost(v_tool: jax.Array, v_ref: jax.Array, w: jax.Array) -> jax.Array:
+    """Eq. 11: f_vel = w || J_lin(q) qd - v_ref ||_1. v_tool (3, ...), v_ref (3,) -> (...)."""
+    return w * jnp.sum(jnp.abs(v_tool - _col(v_ref, v_tool.ndim - 1)), axis=0)
+
+
+def bound_cost(x: jax.Array, lo: jax.Array, hi: jax.Array, w: jax.Array, shrink: float = 0.05) -> jax.Array:
+    """Soft box of Eq. 5 (STORM): w sum_j hinge outside [lo, hi] shrunk by `shrink` of the half range each side.
+
+    x: (n, ...); lo, hi: (n,). Returns (...).
+    """
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * (1.0 - shrink)
+    nd = x.ndim - 1
+    return w * jnp.sum(jax.nn.relu(jnp.abs(x - _col(mid, nd)) - _col(half, nd)), axis=0)
+
+
+def env_collision_cost(d_static: jax.Array, d_dynamic: jax.Array, phi_static: jax.Array, phi_dynamic: jax.Array,
+                       eps: jax.Array, w: jax.Array) -> jax.Array:
+    """Eq. 14 as a penalty: w sum_spheres [phi_1 hinge(eps - d_static) + phi_2 hinge(eps - d_dynamic)].
+
+    The constraint phi_1 d_static + phi_2 d_dynamic - eps_env > 0 is read per distance (a linear sum of the two
+    distances would let a far static scene hide a bin penetration). d_*: (S, ...) sphere distances -> (...).
+    """
+    return w * jnp.sum(phi_static * jax.nn.relu(eps - d_static) + phi_dynamic * jax.nn.relu(eps - d_dynamic), 0)
+
+
+def self_collision_cost(d_links: jax.Array, eps: jax.Array, w: jax.Array) -> jax.Array:
+    """Eq. 15 as a penalty: w hinge(eps_self - d_links), d_links (...) the smallest pair distance."""
+    return w * jax.nn.relu(eps - d_links)
+
+
+# ----------------------------------------------------------------------------------------- the sum
+
+
+TERMS = ("pose", "vel", "bounds", "env", "self")
+
+
+def stage_costs(panda: Panda, static: collision.Cuboids, bin_cuboids: collision.Cuboids, bin_z: jax.Array,
+                q: jax.Array, qd: jax.Array, qdd: jax.Array, t: jax.Array, T_world_target: jax.Array,
+                bin_pose: jax.Array, v_bin: jax.Array, alpha_v: jax.Array, w: CostWeights):
+    """All DBPF terms for trajectories (Eq. 5, 9, 11, 14, 15).
+
+    Args:
+        q, qd, qdd: (K, H, 7) states and accelerations; t: (H,) time of each state from now (s).
+        T_world_target: (4, 4) target tool pose s_tar; bin_pose: (3,) planar bin pose; v_bin: (3,) bin velocity.
+    Returns:
+        (costs (K, H), dict of the terms and the smallest distances d_static, d_dynamic, d_self, each (K, H)).
+    """
+    qT, qdT, qddT = (jnp.moveaxis(a, -1, 0).swapaxes(1, 2) for a in (q, qd, qdd))  # (7, H, K)
+    arm = arm_state(panda, qT, qdT)
+    shift = (w.predict * t)[:, None] * v_bin  # (H, 3) bin (and target) displacement along the horizon
+    p_target = (T_world_target[:3, 3] + shift).T[:, :, None]  # (3, H, 1)
+    f_pose = pose_cost(arm.R_tool, arm.p_tool, T_world_target[:3, :3], p_target, w.pose_rot, w.pose_pos)
+    f_vel = velocity_cost(arm.v_tool, reference_velocity(v_bin, T_world_target, alpha_v), w.vel)
+    f_bounds = (bound_cost(qT, panda.q_min, panda.q_max, w.bounds)
+                + bound_cost(qdT, -panda.qd_max, panda.qd_max, w.bounds)
+                + bound_cost(qddT, -panda.qdd_max, panda.qdd_max, w.bounds))
+    r = panda.sphere_radius[:, None, None]  # (S, 1, 1)
+    x, y, z = arm.spheres  # (S, H, K) each
+    d_static = collision.scene_sdf_xyz(static, x, y, z) - r
+    pose_h = (bin_pose + jnp.concatenate([shift[:, :2], jnp.zeros_like(t)[:, None]], -1))[:, None, :]  # (H, 1, 3)
+    d_dynamic = collision.bin_sdf_xyz(bin_cuboids, pose_h, bin_z, x, y, z) - r
+    d_self = collision.self_distance_xyz(panda, x, y, z)  # (H, K)
+    f_env = env_collision_cost(d_static, d_dynamic, w.phi_static, w.phi_dynamic, w.eps_env, w.env)
+    f_self = self_collision_cost(d_self, w.eps_self, w.self_col)
+    terms = {"pose": f_pose, "vel": f_vel, "bounds": f_bounds, "env": f_env, "self": f_self,
+             "d_static": d_static.min(0), "d_dynamic": d_dynamic.min(0), "d_self": d_self}
+    total = f_pose + f_vel + f_bounds + f_env + f_self
+    return total.T, {k: v.T for k, v in terms.items()}

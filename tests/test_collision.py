@@ -1,0 +1,138 @@
+"""Analytic SDFs against closed-form points and finite differences; self-collision against C MuJoCo."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from dbpf_jax import collision, costs, robot
+
+
+def rot(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_box_sdf_closed_form_points():
+    R = rot([0.3, -0.5, 1.0], 0.7)
+    c, h = np.array([0.2, -0.1, 0.4]), np.array([0.3, 0.2, 0.1])
+    boxes = collision.make_cuboids(c[None], h[None], R[None])
+    local = np.array([
+        [0.0, 0.0, 0.0],  # centre: -min half = -0.1
+        [0.25, 0.0, 0.0],  # inside, 0.05 from the +x face ... but 0.1 from z faces -> -0.05
+        [0.0, 0.0, 0.06],  # inside near +z face: -0.04
+        [0.5, 0.0, 0.0],  # outside a face: 0.2
+        [0.4, 0.3, 0.0],  # outside an edge: sqrt(0.1^2 + 0.1^2)
+        [0.4, -0.3, -0.2],  # outside a corner: sqrt(0.1^2 + 0.1^2 + 0.1^2)
+        [0.3, 0.2, 0.1],  # on the corner: 0
+    ])
+    expected = np.array([-0.1, -0.05, -0.04, 0.2, np.sqrt(0.02), np.sqrt(0.03), 0.0])
+    world = local @ R.T + c
+    got = np.asarray(collision.scene_sdf(boxes, jnp.asarray(world, jnp.float32)))
+    np.testing.assert_allclose(got, expected, atol=2e-6)
+    got_xyz = np.asarray(collision.scene_sdf_xyz(boxes, *jnp.asarray(world.T, jnp.float32)))
+    np.testing.assert_allclose(got_xyz, expected, atol=2e-6)
+    # spheres: closed form
+    np.testing.assert_allclose(collision.sphere_sdf(jnp.zeros(3), 0.5, jnp.array([[0.0, 0.0, 2.0], [0.1, 0, 0]])),
+                               [1.5, -0.4], atol=1e-6)
+
+
+def test_bin_sdf_at_pose_matches_moved_cuboids():
+    local = collision.bin_local("middle")
+    pose = np.array([0.55, -0.2, 0.6])
+    T = np.asarray(collision.planar_pose_matrix(jnp.asarray(pose, jnp.float32), 0.3))
+    world = collision.make_cuboids(np.asarray(local.centre) @ T[:3, :3].T + T[:3, 3], np.asarray(local.half),
+                                   np.broadcast_to(T[:3, :3], (5, 3, 3)))
+    rng = np.random.default_rng(0)
+    x = rng.uniform([0.2, -0.5, 0.2], [0.9, 0.1, 0.6], (200, 3)).astype(np.float32)
+    r = np.zeros(200, np.float32)
+    ref = np.asarray(collision.sphere_distances(world, jnp.asarray(x), r))
+    got = np.asarray(collision.bin_distances(local, jnp.asarray(pose, jnp.float32), 0.3, jnp.asarray(x), r))
+    got_xyz = np.asarray(collision.bin_sdf_xyz(local, jnp.asarray(pose, jnp.float32), 0.3, *jnp.asarray(x.T)))
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    np.testing.assert_allclose(got_xyz, ref, atol=1e-5)
+    assert (ref < 0).any() and (ref > 0).any()
+
+
+def test_sdf_gradient_matches_finite_differences():
+    R = rot([1.0, 2.0, 0.5], -0.4)
+    boxes = collision.make_cuboids([[0.1, 0.0, 0.2], [0.5, 0.3, 0.0]], [[0.2, 0.1, 0.15], [0.05, 0.3, 0.1]],
+                                   np.stack([R, np.eye(3)]))
+    f = lambda p: collision.scene_sdf(boxes, p)  # noqa: E731
+    g = jax.grad(lambda p: f(p))
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-0.4, 0.8, (60, 3))
+    h = 1e-4
+    f64 = lambda p: np.asarray(collision.scene_sdf(boxes, jnp.asarray(p, jnp.float32)))  # noqa: E731
+    for p in pts:
+        fd = np.array([(f64(p + h * e) - f64(p - h * e)) / (2 * h) for e in np.eye(3)])
+        an = np.asarray(g(jnp.asarray(p, jnp.float32)))
+        assert np.all(np.isfinite(an))
+        np.testing.assert_allclose(an, fd, atol=2e-2)
+        assert abs(np.linalg.norm(an) - 1.0) < 1e-3  # an SDF has a unit gradient almost everywhere
+    # the gradient at the box centre (all q < 0, no outside part) stays finite
+    assert np.all(np.isfinite(np.asarray(g(jnp.array([0.1, 0.0, 0.2])))))
+
+
+def test_coordinate_array_kinematics_match_robot(panda):
+    rng = np.random.default_rng(2)
+    q = rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), (20, 7)).astype(np.float32)
+    qd = rng.normal(size=(20, 7)).astype(np.float32)
+    arm = costs.arm_state(panda, jnp.asarray(q.T), jnp.asarray(qd.T))
+    for k in range(20):
+        T = np.asarray(robot.tool_pose(panda, jnp.asarray(q[k])))
+        J = np.asarray(robot.jacobian(panda, jnp.asarray(q[k])))
+        X = np.asarray(robot.sphere_positions(panda, jnp.asarray(q[k])))
+        np.testing.assert_allclose(np.asarray(arm.p_tool[:, k]), T[:3, 3], atol=2e-6)
+        np.testing.assert_allclose(np.asarray(arm.R_tool[:, :, k]), T[:3, :3], atol=2e-6)
+        np.testing.assert_allclose(np.asarray(arm.v_tool[:, k]), J[:3] @ qd[k], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(arm.spheres[:, :, k]).T, X, atol=2e-6)
+    d_blocks = np.asarray(collision.self_distance_xyz(panda, *arm.spheres))
+    d_pairs = np.array([float(robot.self_collision_distance(panda, jnp.asarray(qk))) for qk in q])
+    np.testing.assert_allclose(d_blocks, d_pairs, atol=2e-6)
+
+
+def _sphere_mjcf(panda) -> str:
+    """The Panda chain from the model's joint origins, with one sphere geom per collision sphere."""
+    def pose_attr(T):
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.asarray(T[:3, :3], np.float64).ravel())
+        return f'pos="{T[0, 3]:.9g} {T[1, 3]:.9g} {T[2, 3]:.9g}" quat="{quat[0]:.9g} {quat[1]:.9g} {quat[2]:.9g} {quat[3]:.9g}"'
+
+    Tp, axis = np.asarray(panda.T_parent_joint, np.float64), np.asarray(panda.axis)
+    link, centre, radius = np.asarray(panda.sphere_link), np.asarray(panda.sphere_center), np.asarray(panda.sphere_radius)
+
+    def geoms(l):
+        return "".join(f'<geom name="s{s}" type="sphere" size="{radius[s]:.9g}" pos="{centre[s, 0]:.9g} '
+                       f'{centre[s, 1]:.9g} {centre[s, 2]:.9g}" contype="0" conaffinity="0"/>'
+                       for s in np.nonzero(link == l)[0])
+
+    body = f'<body name="link8" {pose_attr(Tp[7])}>{geoms(8)}</body>'
+    for i in range(6, -1, -1):
+        body = (f'<body name="link{i + 1}" {pose_attr(Tp[i])}><joint name="j{i + 1}" type="hinge" '
+                f'axis="{axis[i, 0]} {axis[i, 1]} {axis[i, 2]}"/>{geoms(i + 1)}{body}</body>')
+    return (f'<mujoco><compiler angle="radian"/><worldbody><body name="link0" '
+            f'{pose_attr(np.asarray(panda.T_world_base))}>{geoms(0)}{body}</body></worldbody></mujoco>')
+
+
+def test_self_collision_matches_mujoco(panda):
+    m = mujoco.MjModel.from_xml_string(_sphere_mjcf(panda))
+    d = mujoco.MjData(m)
+    pairs = np.asarray(panda.self_pairs)
+    # folded home pose, random poses, and poses folded onto themselves (elbow and wrist closed)
+    qs = [np.array(robot.Q_HOME)]
+    rng = np.random.default_rng(3)
+    qs += list(rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), (6, 7)))
+    qs += [np.array([0.0, 1.0, 0.0, -3.0, 0.0, 3.7, 0.0]), np.array([0.0, -1.7, 0.0, -3.0, 0.0, 0.0, 0.0])]
+    signs = []
+    for q in qs:
+        d.qpos[:] = q
+        mujoco.mj_forward(m, d)
+        fromto = np.zeros(6)
+        ref = min(mujoco.mj_geomDistance(m, d, int(i), int(j), 1.0, fromto) for i, j in pairs)
+        ours = float(collision.self_distance(panda, robot.sphere_positions(panda, jnp.asarray(q, jnp.float32))))
+        assert abs(ours - ref) < 1e-5, (q, ours, ref)
+        signs.append(ref < 0)
+    assert any(signs) and not all(signs)  # configurations in and out of collision
