@@ -39,7 +39,7 @@ class MPPIConfig:
         beta: temperature of the softmax over trajectory costs.
         gamma: discount of step costs along the horizon.
         step_size: mean update step (STORM 0.98).
-        sigma: standard deviation of the acceleration noise (rad/s^2).
+        sigma: standard deviation of the acceleration noise (rad/s^2); STORM: init_cov 0.005.
         knots: number of noise knots over the horizon (smooth, correlated noise).
         relative_beta: if True the temperature is beta times the spread (max - min) of the K trajectory costs,
             so the weights keep their shape as costs shrink near the goal (beyond STORM; off reproduces it).
@@ -56,7 +56,7 @@ class MPPIConfig:
     beta: float = 1.0
     gamma: float = 0.98
     step_size: float = 0.98
-    sigma: float = 1.0
+    sigma: float = 0.0707  # sqrt of STORM's init_cov 0.005
     knots: int = 8
     relative_beta: bool = False
     noise_start: float = 1.0

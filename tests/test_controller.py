@@ -1,0 +1,200 @@
+"""The jitted controller in closed loop with a kinematic stand-in robot (q <- commanded q, qd <- commanded qd).
+
+References are closed-form: the target pose, its velocity, the Franka limits, the bin wall's analytic SDF.
+One compiled controller serves every test (weights are arrays, so changing them never recompiles).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dbpf_jax import collision, controller as C, mppi, robot
+from dbpf_jax.costs import CostWeights
+
+K = 128  # samples: the smallest K that passes the tracking tests on the 2-core CPU (benchmarks/README.md)
+DT = 0.02
+BIN_POSE = np.array([0.5, 0.05, 0.0])
+TABLE = (np.array([[0.55, 0.0, -0.05]]), np.array([[0.3, 0.4, 0.05]]))  # top at z = 0, clear of the base
+
+
+@pytest.fixture(scope="module")
+def ctrl(panda):
+    cfg = C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K))
+    params = C.make_params(panda, "middle", 0.0, *TABLE)
+    init, step = C.make_controller(cfg, params)
+
+    def simulate(state, q0, T_targets, v_bin, bin_poses, weights, alpha_v):
+        """Closed loop over len(T_targets) ticks; returns the final state, joint states and commands."""
+        def tick(carry, x):
+            s, q, qd = carry
+            T, bp = x
+            obs = C.Observation(q=q, qd=qd, T_target=T, v_bin=v_bin, bin_pose=bp, weights=weights, alpha_v=alpha_v)
+            s, cmd = step(s, obs)
+            return (s, cmd.q, cmd.qd), (cmd.q, cmd.qd, cmd.safe_stop, cmd.d_dynamic)
+
+        (s, _, _), out = jax.lax.scan(tick, (state, q0, jnp.zeros(7)), (T_targets, bin_poses))
+        return s, out
+
+    return init, jax.jit(jax.vmap(step)), jax.jit(simulate), params
+
+
+def tool(panda, qs):
+    return np.asarray(jax.jit(jax.vmap(lambda q: robot.tool_pose(panda, q)))(jnp.asarray(qs)))
+
+
+def tool_velocity(panda, qs, qds):
+    J = np.asarray(jax.jit(jax.vmap(lambda q: robot.jacobian(panda, q)))(jnp.asarray(qs)))
+    return np.einsum("nij,nj->ni", J[:, :3], np.asarray(qds))
+
+
+def rot_err(R_a, R_b):
+    c = (np.trace(np.swapaxes(R_b, -1, -2) @ R_a, axis1=-2, axis2=-1) - 1) / 2
+    return np.arccos(np.clip(c, -1, 1))
+
+
+def ik(panda, T_goal, q0, iters=300):
+    """Damped least squares on the tool pose (test set-up only)."""
+    f = jax.jit(lambda q: (robot.tool_pose(panda, q), robot.jacobian(panda, q)))
+    q = np.array(q0, np.float64)
+    for _ in range(iters):
+        T, J = (np.asarray(v, np.float64) for v in f(jnp.asarray(q, jnp.float32)))
+        dR = T_goal[:3, :3] @ T[:3, :3].T
+        w = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / 2
+        e = np.concatenate([T_goal[:3, 3] - T[:3, 3], w])
+        q = q + J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e)
+        q = np.clip(q, np.asarray(panda.q_min), np.asarray(panda.q_max))
+    return q.astype(np.float32)
+
+
+def down_pose(p):
+    T = np.eye(4, dtype=np.float32)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # tool z axis pointing down
+    T[:3, 3] = p
+    return T
+
+
+def run(ctrl, q0, T_targets, v_bin=np.zeros(3), bin_pose=(10.0, 0.0, 0.0), weights=None, key=0):
+    init, _, simulate, _ = ctrl
+    n = len(T_targets)
+    w = weights if weights is not None else CostWeights.default()
+    _, (q, qd, stop, d_dyn) = simulate(init(q0, jax.random.PRNGKey(key)), jnp.asarray(q0),
+                                       jnp.asarray(T_targets, jnp.float32), jnp.asarray(v_bin, jnp.float32),
+                                       jnp.broadcast_to(jnp.asarray(bin_pose, jnp.float32), (n, 3)), w,
+                                       jnp.float32(0.0))
+    return np.asarray(q), np.asarray(qd), np.asarray(stop)
+
+
+def test_reaches_static_pose(panda, ctrl):
+    q0 = np.array(robot.Q_HOME, np.float32)
+    q_goal = q0 + np.array([0.4, 0.3, -0.2, 0.3, 0.2, -0.3, 0.3], np.float32)
+    T_goal = tool(panda, q_goal[None])[0]
+    q, qd, stop = run(ctrl, q0, np.broadcast_to(T_goal, (N_TICKS, 4, 4)))
+    T = tool(panda, q[-10:])
+    pos = np.linalg.norm(T[:, :3, 3] - T_goal[:3, 3], axis=-1)
+    assert not stop.any()
+    assert pos.max() < 0.005, pos
+    assert rot_err(T[:, :3, :3], T_goal[:3, :3]).max() < 0.05
+
+
+N_TICKS = 200  # every closed-loop run has this length: one compiled scan
+
+
+def track(panda, ctrl, weights, n=N_TICKS):
+    q0 = np.array(robot.Q_HOME, np.float32) + np.array([-0.4, 0, 0, 0, 0, 0, 0], np.float32)
+    T0 = tool(panda, q0[None])[0]
+    v = np.array([0.0, 0.1, 0.0], np.float32)  # 10 cm/s
+    T_targets = np.repeat(T0[None], n, 0)
+    T_targets[:, :3, 3] += v * DT * np.arange(n)[:, None]
+    q, qd, _ = run(ctrl, q0, T_targets, v_bin=v, weights=weights)
+    T = tool(panda, q)
+    pos = np.linalg.norm(T[:, :3, 3] - (T_targets[:, :3, 3] + v * DT), axis=-1)  # command reaches t + dt
+    vel = np.linalg.norm(tool_velocity(panda, q, qd) - v, axis=-1)
+    return pos[n // 2:], vel[n // 2:]  # steady state: the last 2 s
+
+
+def test_tracks_moving_target(panda, ctrl):
+    pos, vel = track(panda, ctrl, CostWeights.default())
+    assert pos.mean() < 0.01 and pos.max() < 0.015, (pos.mean(), pos.max())
+    assert np.sqrt(np.mean(vel ** 2)) < 0.01, np.sqrt(np.mean(vel ** 2))
+
+
+def test_velocity_matching_drives_the_tool(panda, ctrl):
+    """Eq. 10-11 alone (pose term off): the tool moves at v_ref = v_bin; with the term off it does not."""
+    on = CostWeights.default(pose_rot=0.0, pose_pos=0.0, vel=20.0)
+    off = CostWeights.default(pose_rot=0.0, pose_pos=0.0, vel=0.0)
+    _, vel_on = track(panda, ctrl, on)
+    _, vel_off = track(panda, ctrl, off)
+    assert np.sqrt(np.mean(vel_on ** 2)) < 0.01, np.sqrt(np.mean(vel_on ** 2))
+    assert np.sqrt(np.mean(vel_off ** 2)) > 3 * np.sqrt(np.mean(vel_on ** 2))
+
+
+def test_goes_over_a_bin_wall(panda, ctrl):
+    local = collision.bin_local("middle")
+    A = np.array([0.5, -0.25, 0.09], np.float32)  # outside the bin's -y wall (y = -0.095), below its rim
+    B = np.array([0.5, 0.05, 0.09], np.float32)  # inside the bin, above its floor
+    q0 = ik(panda, down_pose(A), robot.Q_HOME)
+    assert np.linalg.norm(tool(panda, q0[None])[0, :3, 3] - A) < 1e-3
+    # the straight tool path from A to B would cut the wall with the tool's spheres
+    seg = A + np.linspace(0, 1, 200)[:, None] * (B - A)
+    r_tool = float(np.asarray(panda.sphere_radius)[-3])
+    d_seg = np.asarray(collision.bin_distances(local, jnp.asarray(BIN_POSE, jnp.float32), 0.0, jnp.asarray(seg),
+                                               jnp.full(200, r_tool)))
+    assert d_seg.min() < -0.01
+    q, qd, stop = run(ctrl, q0, np.broadcast_to(down_pose(B), (N_TICKS, 4, 4)), bin_pose=BIN_POSE)
+    X = jax.jit(jax.vmap(lambda a: robot.sphere_positions(panda, a)))(jnp.asarray(q))
+    d = np.asarray(collision.bin_distances(local, jnp.asarray(BIN_POSE, jnp.float32), 0.0, X,
+                                           panda.sphere_radius))  # (T, S) every sphere, every tick
+    assert d.min() > 0.0, d.min()
+    T = tool(panda, q[-5:])
+    assert np.linalg.norm(T[:, :3, 3] - B, axis=-1).max() < 0.01
+
+
+N_EP = 6  # episodes of the vmapped step
+
+
+def batch_obs(q, qd, targets):
+    n = len(q)
+    w = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), CostWeights.default())
+    return C.Observation(q=jnp.asarray(q), qd=jnp.asarray(qd), T_target=jnp.asarray(targets, jnp.float32),
+                         v_bin=jnp.zeros((n, 3)), bin_pose=jnp.tile(jnp.asarray(BIN_POSE, jnp.float32), (n, 1)),
+                         weights=w, alpha_v=jnp.zeros(n))
+
+
+def test_commands_within_limits_for_random_targets(panda, ctrl):
+    init, vstep, _, _ = ctrl
+    rng = np.random.default_rng(0)
+    n_ep, n_tick = N_EP, 40
+    lo, hi = np.asarray(panda.q_min), np.asarray(panda.q_max)
+    q = rng.uniform(lo, hi, (n_ep, 7)).astype(np.float32)
+    qd = (rng.uniform(-1, 1, (n_ep, 7)) * 0.5 * np.asarray(panda.qd_max)).astype(np.float32)
+    targets = np.stack([down_pose(p) for p in rng.uniform([-2, -2, -1], [2, 2, 2], (n_ep, 3))])  # many unreachable
+    states = jax.vmap(init)(jnp.asarray(q), jax.random.split(jax.random.PRNGKey(1), n_ep))
+    for t in range(n_tick):
+        states, cmd = vstep(states, batch_obs(q, qd, targets))
+        qc, qdc = np.asarray(cmd.q), np.asarray(cmd.qd)
+        assert np.all(np.isfinite(qc)) and np.all(np.isfinite(qdc))
+        assert np.all(qc >= lo - 1e-6) and np.all(qc <= hi + 1e-6)
+        assert np.all(np.abs(qdc) <= np.asarray(panda.qd_max) + 1e-5)
+        assert np.all(np.abs(qdc - qd) <= np.asarray(panda.qdd_max) * DT + 1e-4)
+        q, qd = qc, qdc
+
+
+def test_nan_observation_gives_a_flagged_safe_stop(panda, ctrl):
+    init, vstep, _, _ = ctrl
+    q = np.tile(np.asarray(robot.Q_HOME, np.float32), (N_EP, 1))
+    qd = np.full((N_EP, 7), 0.5, np.float32)
+    targets = np.tile(down_pose([0.5, 0.0, 0.3]), (N_EP, 1, 1))
+    targets[0] = np.nan  # episode 0: NaN target; episode 1: NaN joint reading; the others are fine
+    q[1, 3] = np.nan
+    states = jax.vmap(init)(jnp.asarray(np.nan_to_num(q)), jax.random.split(jax.random.PRNGKey(0), N_EP))
+    states, cmd = vstep(states, batch_obs(q, qd, targets))
+    stop = np.asarray(cmd.safe_stop)
+    assert stop[0] and stop[1] and not stop[2:].any()
+    assert np.all(np.isfinite(np.asarray(cmd.q))) and np.all(np.isfinite(np.asarray(cmd.qd)))
+    assert np.all(np.isfinite(np.asarray(states.mppi.mean)))
+    # episode 0 decelerates as hard as the limits allow, towards zero velocity
+    np.testing.assert_allclose(np.asarray(cmd.qd[0]), np.maximum(0.5 - np.asarray(panda.qdd_max) * DT, 0.0),
+                               atol=1e-6)
+    # episode 1 falls back to its last command (q0 at rest) and stays there
+    np.testing.assert_allclose(np.asarray(cmd.q[1]), np.asarray(robot.Q_HOME), atol=1e-6)
