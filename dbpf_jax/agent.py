@@ -33,6 +33,8 @@ class DBPFConfig:
         lookahead: look-ahead of the Kalman prediction r (s): perception + planning latency.
         depth_every: control ticks between depth frames (50 Hz / 10 Hz = 5).
         eps_env: env-collision threshold (m); smaller than STORM's 0.05 m so the cup reaches into the bin.
+        reanchor_q: the optimiser plans from the last command while the measured joints stay within this
+            (rad) of it, and from the measurement otherwise.
     """
 
     controller: ControllerConfig = ControllerConfig()
@@ -44,6 +46,7 @@ class DBPFConfig:
     lookahead: float = 0.1
     depth_every: int = 5
     eps_env: float = 0.02
+    reanchor_q: float = 0.05
 
     def __post_init__(self):
         if self.depth_every < 1:
@@ -173,7 +176,13 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
         w = w.replace(pose_rot=w.pose_rot * out.w_pose, pose_pos=w.pose_pos * out.w_pose, vel=w.vel * out.w_vel,
                       phi_dynamic=w.phi_dynamic * out.w_bin)
         bin_pose = jnp.where(kf.initialized, kf.x[:3], jnp.array([10.0, 0.0, 0.0]))
-        o = Observation(q=obs.q, qd=obs.qd, T_target=out.T_target, v_bin=jnp.where(out.w_vel > 0, v_bin, 0.0),
+        # Plan from the reference (the last command) while the servos track it: re-planning from the measured
+        # state, which lags the reference, feeds the lag back as extra velocity every tick (a ratchet).
+        prev_q, prev_qd = state.ctrl.q_cmd, state.ctrl.qd_cmd
+        tracking = (jnp.max(jnp.abs(obs.q - prev_q)) < cfg.reanchor_q) & (state.ctrl.tick > 0)
+        q_plan = jnp.where(tracking, prev_q, obs.q)
+        qd_plan = jnp.where(tracking, prev_qd, obs.qd)
+        o = Observation(q=q_plan, qd=qd_plan, T_target=out.T_target, v_bin=jnp.where(out.w_vel > 0, v_bin, 0.0),
                         bin_pose=bin_pose, weights=w, alpha_v=jnp.where(approach, tc.alpha_v, 0.0))
         cs, cmd = c_step(state.ctrl, o)
         n_empty = state.n_empty + (depth_tick & ~p.found).astype(jnp.int32)

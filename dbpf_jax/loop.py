@@ -1,0 +1,232 @@
+"""Closed-loop episodes: the DBPF controller (agent.py) driving the simulated cell, batched.
+
+Rates: control 50 Hz (one env step), marker 30 Hz (`sensors.marker_frame_due`), wrist depth 10 Hz (every
+`DBPFConfig.depth_every` ticks). The tick counter is one scalar for the whole batch, so the depth branch is a
+real branch under vmap.
+
+Two back ends, one episode definition:
+  * "mjx": the whole episode is jitted -- env step, ray-cast depth (mjx.ray), marker line of sight and the
+    controller -- in `lax.scan` chunks over ticks, vmapped over episodes and sharded over all local devices.
+  * "cpu": C MuJoCo physics (sim_cpu.CpuEnv, threads), depth by mj_multiRay and the marker ray test on the host,
+    the same jitted, vmapped controller step. MJX is 40-60x slower than C MuJoCo on a CPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dbpf_jax import agent, robot, scene, sensors, sim, task
+from dbpf_jax.experiments import Cell, SweepConfig
+from dbpf_jax.sweep import TrialResult
+
+MAX_TIME = 20.0  # s of simulated time an episode may take
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    agent: agent.DBPFConfig = agent.DBPFConfig()
+    env: sim.EnvConfig = sim.EnvConfig()
+    max_time: float = MAX_TIME
+    n_layouts: int = 8
+    chunk_ticks: int = 50  # MJX: ticks per jitted scan call (the host checks for early exit between calls)
+
+    @staticmethod
+    def quality(name: str) -> "LoopConfig":
+        if name == "full":
+            return LoopConfig()
+        if name == "fast":
+            return LoopConfig(agent=agent.DBPFConfig.fast(), n_layouts=2)
+        raise ValueError(f"quality: allowed 'full', 'fast'; got {name!r}")
+
+
+def scenario_of(cell: Cell, n_layouts: int, seed: int = 0) -> scene.Scenario:
+    return scene.Scenario(bin=cell.bin, n_objects=cell.objects, arrangement=cell.arrangement, motion=cell.motion,
+                          speed=cell.speed, seed=seed, n_layouts=n_layouts)
+
+
+@functools.lru_cache(maxsize=16)
+def _scene(sc: scene.Scenario) -> scene.Scene:
+    return scene.build_scene(sc)
+
+
+def _base_yaw(T: np.ndarray) -> float:
+    return math.atan2(T[1, 0], T[0, 0])
+
+
+@functools.lru_cache(maxsize=1)
+def _tamn_scorer(T_world_base: tuple):
+    import os
+
+    from dbpf_jax.tamn import load_tamn, make_tamn_scorer
+
+    return make_tamn_scorer(load_tamn(os.environ.get("DBPF_TAMN_DIR")), jnp.asarray(np.array(T_world_base).reshape(4, 4), jnp.float32))
+
+
+class Episodes:
+    """Everything one cell needs: the scene, the environment, the controller (compiled once per shape)."""
+
+    def __init__(self, cell: Cell, backend: str, cfg: LoopConfig):
+        self.cfg, self.cell, self.backend = cfg, cell, backend
+        self.sc = _scene(scenario_of(cell, cfg.n_layouts))
+        self.info = scene.cell_info(self.sc.scenario)
+        Tb = self.info["T_world_base"]
+        self.panda = robot.load_panda(self.sc.scenario.tool, tuple(Tb[:3, 3]), _base_yaw(Tb))
+        if backend == "mjx":
+            self.env = sim.MjxEnv(self.sc, cfg.env)
+        else:
+            from dbpf_jax.sim_cpu import CpuEnv
+
+            self.env = CpuEnv(self.sc, cfg.env)
+        a = cfg.agent
+        # The pedestal carries link0, whose spheres reach into it; link0 cannot move, so it is left out.
+        keep = [i for i, n in enumerate(self.info["static_names"]) if n != "pedestal"]
+        params = agent.make_params(self.panda, self.sc.scenario.bin_size, self.info["bin_z"],
+                                   self.info["static_centres"][keep], self.info["static_half"][keep],
+                                   self.info["static_rot"][keep], a)
+        self.init, self.step = agent.make_dbpf(a, params, _tamn_scorer(tuple(np.asarray(Tb, float).ravel())))
+        self.ids = self.sc.ids
+        self.n_ticks = int(round(cfg.max_time / a.controller.dt_ctrl))
+        self.dt = a.controller.dt_ctrl
+        m = self.sc.model
+        self.env_cam = m.camera("env").id
+        self.wrist_cam = m.camera("wrist").id
+        self.bin_body = int(self.ids["bin_body"])
+
+    # ------------------------------------------------------------------------------------------- results
+    def results(self, metrics, modes_max, n_ticks_run) -> list[TrialResult]:
+        m = jax.tree_util.tree_map(np.asarray, metrics)
+        out = []
+        for i in range(len(m.success)):
+            succ = bool(m.success[i])
+            tt = float(m.t_lift[i] - m.t_enter[i]) if succ and np.isfinite(m.t_enter[i]) else None
+            if succ:
+                why = ""
+            elif m.unstable[i]:
+                why = "unstable"
+            elif m.collision[i]:
+                why = "collision"
+            elif not np.isfinite(m.t_enter[i]):
+                why = "bin_never_arrived"
+            elif modes_max[i] < task.Mode.TRACK:
+                why = "no_suction_pose"
+            elif modes_max[i] < task.Mode.APPROACH:
+                why = "never_reached_target"
+            elif modes_max[i] < task.Mode.PICK:
+                why = "no_contact"
+            else:
+                why = "no_seal_or_lift"
+            out.append(TrialResult(success=succ, total_time=tt, collision=bool(m.collision[i]), failure=why,
+                                   picked_object=int(m.picked[i]) if succ else None, unstable=bool(m.unstable[i])))
+        return out
+
+
+# ----------------------------------------------------------------------------------------- CPU back end
+
+
+def run_cpu(ep: Episodes, method: str, seeds, record: bool = False):
+    """Run len(seeds) episodes of one method on the C MuJoCo back end. Returns (results, trace)."""
+    import mujoco
+
+    cfg = ep.cfg.agent
+    abl = task.Ablation.for_method(method)
+    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    k_env, k_ctrl, k_sens = (jnp.stack(k) for k in zip(*[jax.random.split(k, 3) for k in keys]))
+    state = ep.env.reset_batch(k_env)
+    obs = ep.env.observe_batch(state)
+    B = len(seeds)
+    astate = jax.jit(jax.vmap(ep.init))(jnp.asarray(obs["q"], jnp.float32), k_ctrl)
+    mstate = jax.vmap(lambda _: sensors.marker_init())(jnp.arange(B))
+    step = jax.jit(jax.vmap(ep.step, in_axes=(0, 0, None, None)))
+    m_obs = jax.jit(jax.vmap(sensors.marker_observe))
+    noise = jax.jit(jax.vmap(lambda d, k: sensors.add_depth_noise(d, k, cfg.intr)))
+    H, W = cfg.intr.height, cfg.intr.width
+    depth = np.zeros((B, H, W), np.float32)
+    marker = np.zeros((B, 3), np.float32)
+    has_marker = np.zeros(B, bool)
+    bin_size = ep.sc.scenario.bin_size
+    bin_z = ep.info["bin_z"]
+    modes_max = np.zeros(B, int)
+    trace = []
+    for k in range(ep.n_ticks):
+        t = k * ep.dt
+        datas, models = state.datas, state.models
+        if bool(sensors.marker_frame_due(jnp.asarray(t), jnp.asarray(ep.dt), sensors.MarkerConfig().rate_hz)):
+            vis = np.zeros(B, bool)
+            for i, (m, d) in enumerate(zip(models, datas)):
+                Tb = np.eye(4)
+                Tb[:3, 3] = [obs["bin_pose"][i][0], obs["bin_pose"][i][1], bin_z]
+                vis[i] = sensors.marker_line_of_sight_mujoco(m, d, d.cam_xpos[ep.env_cam], Tb, bin_size,
+                                                             ep.bin_body)
+            pose4 = np.concatenate([obs["bin_pose"][:, :2], np.full((B, 1), bin_z), obs["bin_pose"][:, 2:3]], 1)
+            ks = jax.vmap(lambda kk: jax.random.fold_in(kk, k))(k_sens)
+            mstate, z, seen = m_obs(mstate, jnp.asarray(pose4, jnp.float32), jnp.asarray(vis), ks)
+            marker = np.asarray(z)[:, [0, 1, 3]]
+            has_marker = np.asarray(seen)
+        else:
+            has_marker = np.zeros(B, bool)
+        depth_tick = k % cfg.depth_every == 0
+        if depth_tick:
+            for i, (m, d) in enumerate(zip(models, datas)):
+                Tc = sensors.camera_pose_from_data(d.cam_xpos[ep.wrist_cam], d.cam_xmat[ep.wrist_cam])
+                depth[i] = sensors.depth_image_mujoco(m, d, Tc, cfg.intr)
+            ks = jax.vmap(lambda kk: jax.random.fold_in(kk, 100000 + k))(k_sens)
+            depth_in = noise(jnp.asarray(depth), ks)
+        else:
+            depth_in = jnp.asarray(depth)
+        o = agent.DBPFObs(t=jnp.full(B, t, jnp.float32), q=jnp.asarray(obs["q"], jnp.float32),
+                          qd=jnp.asarray(obs["qd"], jnp.float32),
+                          force=jnp.asarray(obs["contact_force"], jnp.float32),
+                          attached=jnp.asarray(obs["attached"]) >= 0, depth=depth_in,
+                          marker=jnp.asarray(marker), has_marker=jnp.asarray(has_marker))
+        astate, cmd = step(astate, o, abl, jnp.asarray(depth_tick))
+        modes = np.asarray(cmd.mode)
+        modes_max = np.maximum(modes_max, modes)
+        state = ep.env.step_batch(state, sim.Command(q=cmd.q, qd=cmd.qd, vacuum=cmd.vacuum))
+        obs = ep.env.observe_batch(state)
+        met = state.tick.metrics
+        if record:
+            trace.append(dict(t=t, mode=modes.copy(), q=np.asarray(obs["q"]).copy(),
+                              T_target=np.asarray(cmd.T_target).copy(), depth=np.asarray(depth_in).copy()
+                              if depth_tick else None))
+        done = np.asarray(met.success) | np.asarray(met.unstable)
+        if done.all():
+            break
+    return ep.results(state.tick.metrics, modes_max, k + 1), trace
+
+
+# ----------------------------------------------------------------------------------------- batch runner
+
+
+def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None = None, quality: str = "full"):
+    """A `sweep.BatchRunner` for `cfg`, and the back end, device name and batch size it uses."""
+    platform = jax.default_backend()
+    if backend == "auto":
+        backend = "mjx" if platform == "gpu" else "cpu"
+    if backend not in ("mjx", "cpu"):
+        raise ValueError(f"backend: allowed 'auto', 'mjx', 'cpu'; got {backend!r}")
+    lc = LoopConfig.quality(quality)
+    device = f"{platform}:{jax.devices()[0].device_kind}"
+    if batch is None:
+        batch = 8 if backend == "cpu" else 1024
+    if batch < 1:
+        raise ValueError(f"batch: allowed an integer >= 1; got {batch}")
+    cache: dict = {}
+
+    def run_batch(cell: Cell, method: str, seeds):
+        if cell.key not in cache:
+            cache.clear()
+            cache[cell.key] = Episodes(cell, backend, lc)
+        ep = cache[cell.key]
+        if backend == "cpu":
+            return run_cpu(ep, method, seeds)[0]
+        from dbpf_jax.loop_mjx import run_mjx
+
+        return run_mjx(ep, method, seeds)[0]
+
+    return run_batch, backend, device, batch
