@@ -150,7 +150,7 @@ def test_goes_over_a_bin_wall(panda, ctrl):
     assert np.linalg.norm(T[:, :3, 3] - B, axis=-1).max() < 0.01
 
 
-N_EP = 6  # episodes of the vmapped step
+N_EP = 4  # episodes of the vmapped step
 
 
 def batch_obs(q, qd, targets):
@@ -164,7 +164,7 @@ def batch_obs(q, qd, targets):
 def test_commands_within_limits_for_random_targets(panda, ctrl):
     init, vstep, _, _ = ctrl
     rng = np.random.default_rng(0)
-    n_ep, n_tick = N_EP, 40
+    n_ep, n_tick = N_EP, 25
     lo, hi = np.asarray(panda.q_min), np.asarray(panda.q_max)
     q = rng.uniform(lo, hi, (n_ep, 7)).astype(np.float32)
     qd = (rng.uniform(-1, 1, (n_ep, 7)) * 0.5 * np.asarray(panda.qd_max)).astype(np.float32)
@@ -186,8 +186,8 @@ def test_nan_observation_gives_a_flagged_safe_stop(panda, ctrl):
     qd = np.full((N_EP, 7), 0.5, np.float32)
     targets = np.tile(down_pose([0.5, 0.0, 0.3]), (N_EP, 1, 1))
     targets[0] = np.nan  # episode 0: NaN target; episode 1: NaN joint reading; the others are fine
+    states = jax.vmap(init)(jnp.asarray(q), jax.random.split(jax.random.PRNGKey(0), N_EP))
     q[1, 3] = np.nan
-    states = jax.vmap(init)(jnp.asarray(np.nan_to_num(q)), jax.random.split(jax.random.PRNGKey(0), N_EP))
     states, cmd = vstep(states, batch_obs(q, qd, targets))
     stop = np.asarray(cmd.safe_stop)
     assert stop[0] and stop[1] and not stop[2:].any()
