@@ -449,6 +449,7 @@ def model_xml(scenario: Scenario, objects: list[dict]) -> str:
 <option timestep="{ph.dt}" iterations="{ph.iterations}" ls_iterations="{ph.ls_iterations}" solver="Newton"
         integrator="implicitfast" cone="pyramidal"><flag eulerdamp="disable"/></option>
 <size memory="4M"/>
+<default><geom solref="0.008 1" solimp="0.95 0.99 0.001"/></default>
 <visual><global offwidth="1280" offheight="960"/><quality shadowsize="2048"/></visual>
 <asset>
   <texture name="marker" type="2d" file="marker.png"/>

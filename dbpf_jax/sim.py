@@ -308,7 +308,7 @@ def post_tick(p: Params, tick: Tick, ph: Physics, vacuum: jax.Array, unstable: j
     ok = (ph.cup_dist < cfg.seal_dist) & aligned & (speed < cfg.rel_speed_max)
     k = jnp.argmin(jnp.where(ok, ph.cup_dist, jnp.inf)).astype(jnp.int32)
     attach = vacuum & (tick.attached < 0) & jnp.any(ok) & ~unstable
-    relpos = R_cup.T @ rel[k]
+    relpos = R_cup.T @ (rel[k] + ph.cup_normal[k] * jnp.maximum(-ph.cup_dist[k], 0.0))  # hold without the dent
     relquat = _quat_mul(_quat_conj(ph.xquat[cup]), ph.xquat[ob[k]])
     row = tick.eq_data[k].at[0:3].set(0.0).at[3:6].set(relpos).at[6:10].set(relquat)
     eq_data = jnp.where(attach, tick.eq_data.at[k].set(row), tick.eq_data)
@@ -525,7 +525,7 @@ def _ik_step(panda, q, p_d, R_d, damping: float = 0.05, gain: float = 1.0):
 
 
 def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float = 0.12, speed: float = 0.1,
-                  on_tick=None):
+                  on_tick=None, commands_out: list | None = None):
     """A straight-line test controller: hover above object `target`, descend onto its top with the vacuum on,
     lift clear of the rim. Works on both back ends; returns the final state.
 
@@ -533,6 +533,7 @@ def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float =
         env: MjxEnv or CpuEnv. keys: (B, 2) episode keys. n_ticks: control ticks (50 Hz).
         hover: start height above the object's top (m). speed: Cartesian speed of the descent and lift (m/s).
         on_tick: optional callback(tick_index, state).
+        commands_out: if a list, each tick's Command is appended (to replay the episode open loop).
     """
     panda = robot.load_panda(env.scene.scenario.tool)
     step_ik = jax.jit(jax.vmap(lambda q, p, R: _ik_step(panda, q, p, R), in_axes=(0, 0, None)))
@@ -564,7 +565,19 @@ def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float =
             q_new = q_cmd + (q_new - q_cmd) * 0.25
         cmd = Command(q=q_new, qd=(q_new - q_cmd) / dt, vacuum=jnp.asarray(phase >= 1))
         q_cmd = q_new
+        if commands_out is not None:
+            commands_out.append(cmd)
         state = env.step_batch(state, cmd)
         if on_tick is not None:
             on_tick(t, state)
     return state
+
+
+def replay(p: Params, key: jax.Array, commands: Command) -> tuple[EnvState, jax.Array]:
+    """reset(key) then the commands (leading axis T) open loop; returns the final state and the arm q (T, 7)
+    after every tick. One jittable program (tests, back-end comparisons)."""
+    def body(st, cmd):
+        st = step(p, st, cmd)
+        return st, st.data.qpos[np.array(p.ids["arm_qpos"])]
+
+    return jax.lax.scan(body, reset(p, key), commands)
