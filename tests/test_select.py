@@ -1,6 +1,7 @@
 """The pose selection metric M (Eq. 4): weights, reachability, consistency, masking, jit/vmap."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -30,9 +31,14 @@ def const_scorer(T):  # every pose reachable, the same score in every direction
     return jnp.full(T.shape[:-2] + (128,), 0.5)
 
 
+@functools.lru_cache(maxsize=None)
+def jitted(scorer):  # one compiled program per scorer: weights are arguments
+    return jax.jit(lambda prm, c, T_t, T_p, h, v, a: select_pose(prm, scorer, c, T_t, T_p, h, v, a))
+
+
 def call(cfg, scorer, c, T_t, T_prev=None, has_prev=False, v_bin=(0.08, 0.0, 0.0), alpha_v=0.05):
     T_prev = jnp.eye(4) if T_prev is None else T_prev
-    f = jax.jit(lambda prm, c, T_t, T_p, h, v, a: select_pose(prm, scorer, c, T_t, T_p, h, v, a))
+    f = jitted(scorer)
     return f(cfg.params(), c, T_t, T_prev, jnp.asarray(has_prev), jnp.asarray(v_bin, jnp.float32),
              jnp.asarray(alpha_v, jnp.float32))
 
@@ -53,13 +59,13 @@ def test_only_suction_weight_picks_the_best_scored_valid_candidate():
 
 
 @pytest.fixture(scope="module")
-def tamn_scorer():
-    return tamn.make_tamn_scorer(tamn.load_tamn())
+def scorers(panda):
+    return {"tamn": tamn.make_tamn_scorer(tamn.load_tamn()), "exact": tam.make_exact_scorer(panda)}
 
 
 @pytest.mark.parametrize("which", ["tamn", "exact"])
-def test_unreachable_candidate_never_wins(panda, tamn_scorer, which):
-    scorer = tamn_scorer if which == "tamn" else tam.make_exact_scorer(panda)
+def test_unreachable_candidate_never_wins(scorers, which):
+    scorer = scorers[which]
     # candidate 0 is far out of reach but best on every other term (suction score, height, consistency)
     pos = np.array([[1.5, 0.0, 0.4], [0.5, 0.1, 0.1], [0.55, -0.1, 0.12]])
     U = np.array([1.0, 0.3, 0.2])

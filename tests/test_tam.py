@@ -72,14 +72,6 @@ def test_ik_reproduces_reachable_poses(panda, pin_model, free_yaw):
         assert ang < 0.01
 
 
-def test_ik_reports_unreachable_poses(panda):
-    T = jnp.tile(jnp.eye(4).at[:3, :3].set(jnp.diag(jnp.array([1.0, -1.0, -1.0]))), (3, 1, 1))
-    T = T.at[:, :3, 3].set(jnp.array([[1.4, 0.0, 0.3], [0.0, -1.3, 0.5], [0.9, 0.9, 0.2]]))
-    scores, ok = jax.jit(jax.vmap(lambda x: tam.tam_scores(panda, x)))(T)
-    assert not np.asarray(ok).any()
-    np.testing.assert_array_equal(np.asarray(scores), -1.0)
-
-
 def test_condition_and_quality_index_match_pinocchio_and_numpy(panda, pin_model):
     model, data, tool = pin_model
     rng = np.random.default_rng(2)
@@ -93,27 +85,42 @@ def test_condition_and_quality_index_match_pinocchio_and_numpy(panda, pin_model)
         np.testing.assert_allclose(i, np.linalg.norm(np.asarray(n, np.float64) @ J[:3], axis=1), rtol=1e-4, atol=1e-6)
 
 
-def test_tam_ignores_rotation_about_the_approach_axis(panda):
+@pytest.fixture(scope="module")
+def exact_batch(panda):
+    """Exact TAM of one batch (one compilation): 3 unreachable poses, 4 reachable poses and the same 4 turned
+    90 deg about their approach axis, 256 held-out workspace poses."""
+    down = jnp.eye(4).at[:3, :3].set(jnp.diag(jnp.array([1.0, -1.0, -1.0])))
+    far = jnp.tile(down, (3, 1, 1)).at[:, :3, 3].set(jnp.array([[1.4, 0.0, 0.3], [0.0, -1.3, 0.5], [0.9, 0.9, 0.2]]))
     T = reachable_targets(panda, 4, seed=3)
-    Rz = jnp.eye(4).at[:2, :2].set(jnp.array([[0.0, -1.0], [1.0, 0.0]]))  # 90 deg about the tool z
-    both = jnp.concatenate([T, T @ Rz])
-    s, ok = jax.jit(jax.vmap(lambda x: tam.tam_scores(panda, x)))(both)
+    Rz = jnp.eye(4).at[:2, :2].set(jnp.array([[0.0, -1.0], [1.0, 0.0]]))
+    held_out = tamn.sample_poses(jax.random.PRNGKey(20_261_213), 256)  # not a training key
+    poses = jnp.concatenate([far, T, T @ Rz, held_out])
+    scores, ok = jax.jit(jax.vmap(lambda x: tam.tam_scores(panda, x)))(poses)
+    return {"far": (scores[:3], ok[:3]), "yaw": (scores[3:11], ok[3:11]), "held_out": (held_out, scores[11:])}
+
+
+def test_ik_reports_unreachable_poses(exact_batch):
+    scores, ok = exact_batch["far"]
+    assert not np.asarray(ok).any()
+    np.testing.assert_array_equal(np.asarray(scores), -1.0)
+
+
+def test_tam_ignores_rotation_about_the_approach_axis(exact_batch):
+    s, ok = exact_batch["yaw"]
     assert np.asarray(ok).all()
     s = np.asarray(s)
     np.testing.assert_allclose(s[:4], s[4:], atol=2e-3)
     assert s.min() >= 0 and s.max() <= 1
 
 
-def test_shipped_tamn_matches_exact_tam_on_held_out_poses(panda):
+def test_shipped_tamn_matches_exact_tam_on_held_out_poses(exact_batch):
     model = tamn.load_tamn()
-    T = tamn.sample_poses(jax.random.PRNGKey(20_261_213), 256, model.workspace)  # not a training key
-    exact, _ = jax.jit(jax.vmap(lambda x: tam.tam_scores(panda, x)))(T)
-    pred = jax.jit(tamn.make_tamn_scorer(model))(T)
-    mse = float(jnp.mean((pred - exact) ** 2))
+    T, exact = exact_batch["held_out"]
+    scorer = jax.jit(tamn.make_tamn_scorer(model))
+    mse = float(jnp.mean((scorer(T) - exact) ** 2))
     assert mse < 0.004, mse
     # outside its workspace the network declares poses unreachable
-    far = T.at[:, 0, 3].add(2.0)
-    np.testing.assert_array_equal(np.asarray(jax.jit(tamn.make_tamn_scorer(model))(far)), -1.0)
+    np.testing.assert_array_equal(np.asarray(scorer(T.at[:, 0, 3].add(2.0))), -1.0)
 
 
 def test_train_tamn_small_runs_and_resumes(tmp_path):
