@@ -1,7 +1,7 @@
 """Perception tick speed: wrist depth by ray casting (mjx.ray) + suction candidates, one episode and a batch.
 
     python benchmarks/perception.py --out results/            # CPU scale: batch 1,024 in chunks of 32
-    python benchmarks/perception.py --out results/ --full     # GPU scale: batch 4,096, no chunking
+    python benchmarks/perception.py --out results/ --full     # GPU scale: batch 4,096 in one vmapped call
 
 One tick = `sensors.wrist_depth` (vmapped mjx.ray over the pixels of the default cell, D435 noise) followed by
 `perception.perceive` (crop at the bin pose, normals, 64 candidates, seal/wrench, NMS). Also timed: the C MuJoCo
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="folder for perception.json")
     p.add_argument("--full", action="store_true", help="GPU scale: batch 4096, no chunking")
     p.add_argument("--batch", type=int, default=None, help="episodes (default 1024; 4096 with --full)")
-    p.add_argument("--chunk", type=int, default=None, help="episodes per lax.map step (default 32; batch with --full)")
+    p.add_argument("--chunk", type=int, default=None, help="episodes per vmapped call (default 32; the whole batch with --full)")
     p.add_argument("--width", type=int, default=128)
     p.add_argument("--height", type=int, default=75)
     p.add_argument("--reps", type=int, default=None, help="timed repetitions (default 20 single / 2 batch)")
@@ -118,11 +118,19 @@ def main(argv=None) -> int:
     T_bins = jnp.tile(T_bin, (batch, 1, 1)).at[:, 0, 3].add(bx)
     keys = jax.random.split(jax.random.key(2), batch)
 
-    def batched(dxb, T_bins, keys):
-        return jax.lax.map(lambda xs: tick(xs[0], T_cam, xs[1], xs[2]), (dxb, T_bins, keys), batch_size=chunk)
+    # chunks of `chunk` episodes, one vmapped call each, looped on the host (compiled once for the chunk shape)
+    vtick = jax.jit(jax.vmap(tick, in_axes=(0, None, 0, 0)))
 
-    c, med, best = _time(jax.jit(batched), dxb, T_bins, keys, reps=repsb)
-    res["batch_tick"] = dict(compile_s=c, median_s=med, min_s=best, episode_ticks_per_s=batch / med)
+    def batched(dxb, T_bins, keys):
+        outs = []
+        for i in range(0, batch, chunk):
+            sl = slice(i, i + chunk)
+            outs.append(vtick(jax.tree.map(lambda x: x[sl], dxb), T_cam, T_bins[sl], keys[sl]))
+        return outs
+
+    c, med, best = _time(batched, dxb, T_bins, keys, reps=repsb)
+    res["batch_tick"] = dict(compile_s=c - med, median_s=med, min_s=best, episode_ticks_per_s=batch / med,
+                             note="compile_s = first call minus the median run")
 
     # 30 Hz marker model + Kalman update for the batch (no ray test)
     kf = jax.vmap(lambda _: predict.init())(jnp.arange(batch))

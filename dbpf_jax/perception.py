@@ -128,7 +128,9 @@ class DepthPerception:
     """What one depth frame gives the controller.
 
     candidates: Candidates with N rows, sorted by score (best first).
-    n_points: () int32, valid points of the cloud cropped to the bin (Alg. 1's N_pcl).
+    n_points: () int32, valid points of the cloud cropped to the bin (Alg. 1's N_pcl). One point per pixel:
+        compare with Alg. 1's N_min = 1024 (a 640 x 480 D435 image) scaled by the pixel ratio,
+        dbpf_jax.task.scaled_n_min(width, height): 32 at the default 128 x 75.
     n_bad_pixels: () int32, NaN/inf pixels in the input (masked, counted).
     points: (H*W, 3) world-frame cloud; valid: (H*W,) bool, in the bin crop.
     """

@@ -160,7 +160,7 @@ def test_wrench_falls_off_away_from_the_centroid(frame):
 def test_perceive_crops_to_the_bin_and_scores_the_box_top(frame):
     depth, T, obj = frame
     lo, hi = perception.bin_box(SIZE)
-    T_bin = perception.planar_pose_matrix(0.0, 0.0, 0.0, 0.0)
+    T_bin = jnp.eye(4)
     f = jax.jit(lambda dep, key: perception.perceive(dep, jnp.asarray(T, jnp.float32), T_bin, lo, hi, key, INTR))
     out = f(jnp.asarray(depth), jax.random.key(0))
     # crop = exactly the pixels that see an object, minus the sphere's lowest 6 mm (floor margin)
@@ -181,7 +181,7 @@ def test_perceive_crops_to_the_bin_and_scores_the_box_top(frame):
 def test_bad_data_is_masked_and_counted(frame):
     depth, T, _ = frame
     lo, hi = perception.bin_box(SIZE)
-    T_bin = perception.planar_pose_matrix(0.0, 0.0, 0.0, 0.0)
+    T_bin = jnp.eye(4)
     f = jax.jit(jax.vmap(lambda dep, key: perception.perceive(dep, jnp.asarray(T, jnp.float32), T_bin, lo, hi,
                                                               key, INTR)))
     bad = np.array(depth)
@@ -192,7 +192,7 @@ def test_bad_data_is_masked_and_counted(frame):
     assert int(out.n_points[1]) == 0 and not bool(jnp.any(out.candidates.valid[1]))
     assert bool(jnp.all(jnp.isfinite(out.candidates.score))) and bool(jnp.any(out.candidates.valid[0]))
     # the bin estimate shifted by 30 cm: the crop follows the estimate, not the truth
-    T_far = perception.planar_pose_matrix(0.3, 0.0, 0.0, 0.0)
+    T_far = jnp.eye(4).at[0, 3].set(0.3)
     g = jax.jit(jax.vmap(lambda Tb: perception.crop_to_bin(*perception.back_project(jnp.asarray(depth), INTR,
                                                                                    jnp.asarray(T, jnp.float32)),
                                                            Tb, lo, hi)))

@@ -136,3 +136,32 @@ def test_marker_latency_dropout_and_line_of_sight(world):
     # from behind (+y) the marker faces away
     assert not bool(sensors.marker_line_of_sight(mx, dx, jnp.array([0.0, 1.0, 3.0]), T_bin, size, 0))
     assert wall_body > 0
+
+
+def test_wrist_camera_on_the_cell_mjx_equals_c_mujoco_and_fk():
+    """The real cell: the wrist camera's FK pose is MuJoCo's camera, and both ray casters give one image."""
+    from dbpf_jax import robot, scene
+
+    sc = scene.Scenario(n_layouts=1)
+    cell = scene.build_scene(sc)
+    m, ids = cell.model, cell.ids
+    d = mujoco.MjData(m)
+    d.qpos[:] = cell.layouts[0]
+    q = np.array([-1.57, -0.2, 0.0, -2.3, 0.0, 2.1, 0.785])  # looking down into the bin at x = 0
+    d.qpos[ids["arm_qpos"]] = q
+    d.qpos[ids["bin_qpos"]] = [-scene.BIN_START_X, 0.0]
+    for a in ids["obj_qpos"]:
+        d.qpos[a] -= scene.BIN_START_X
+    mujoco.mj_forward(m, d)
+    cid = m.camera("wrist").id
+    T_mj = sensors.camera_pose_from_data(d.cam_xpos[cid], d.cam_xmat[cid])
+    T_fk = np.asarray(robot.camera_pose(robot.load_panda(sc.tool), jnp.asarray(q, jnp.float32)))
+    np.testing.assert_allclose(T_fk, T_mj, atol=1e-5)
+    intr = d435_depth(64, 36)
+    flange = m.body("flange").id
+    c_img = sensors.depth_image_mujoco(m, d, T_mj, intr, bodyexclude=flange)
+    mx = mjx.put_model(m)
+    j_img = np.asarray(jax.jit(lambda dx, T: sensors.depth_image_mjx(mx, dx, T, intr, flange))(
+        mjx.put_data(m, d), jnp.asarray(T_mj, jnp.float32)))
+    assert np.mean(c_img > 0) > 0.8  # the bin fills the view
+    np.testing.assert_allclose(j_img, c_img, atol=1e-4)
