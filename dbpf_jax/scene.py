@@ -626,3 +626,33 @@ def render(model, data, camera: str = "env", width: int | None = None, height: i
     if renderer is None:
         r.close()
     return img
+
+
+def add_scenario_arguments(p) -> None:
+    """The Scenario fields as command-line options (shared by `dbpf render` and `dbpf demo`)."""
+    d = Scenario()
+    p.add_argument("--bin", default=d.bin, help="small | middle | large | L,W,H in metres (default %(default)s)")
+    p.add_argument("--objects", type=int, default=d.n_objects, help="number of objects (default %(default)s)")
+    p.add_argument("--arrangement", default=d.arrangement, choices=ARRANGEMENTS)
+    p.add_argument("--motion", default=d.motion, choices=MOTIONS)
+    p.add_argument("--speed", default=str(d.speed), help="m/s, or MIN,MAX for --motion varying")
+    p.add_argument("--seed", type=int, default=d.seed)
+
+
+def scenario_from_args(args, **overrides) -> Scenario:
+    def floats(s):
+        return tuple(float(v) for v in s.split(",")) if "," in s else float(s)
+
+    try:
+        b = args.bin if args.bin in bins.BIN_SIZES or "," not in args.bin else floats(args.bin)
+        speed = floats(args.speed)
+    except ValueError:
+        raise SystemExit(f"--bin must be small|middle|large or L,W,H and --speed a number or MIN,MAX (m/s), "
+                         f"got --bin {args.bin!r} --speed {args.speed!r}") from None
+    kw = dict(bin=b, n_objects=args.objects, arrangement=args.arrangement, motion=args.motion, speed=speed,
+              seed=args.seed)
+    kw.update(overrides)
+    try:
+        return Scenario(**kw)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None

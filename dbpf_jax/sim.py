@@ -581,3 +581,20 @@ def replay(p: Params, key: jax.Array, commands: Command) -> tuple[EnvState, jax.
         return st, st.data.qpos[np.array(p.ids["arm_qpos"])]
 
     return jax.lax.scan(body, reset(p, key), commands)
+
+
+def render_state(env, state, i: int = 0, camera: str = "env", renderer=None, width=None, height=None):
+    """RGB image (H, W, 3) of episode i of a batched state of either back end (C MuJoCo renderer)."""
+    import mujoco
+
+    m = env.scene.model
+    if env.backend == "cpu":
+        d = state.datas[i]
+    else:
+        from mujoco import mjx
+
+        d = mujoco.MjData(m)
+        one = jax.tree_util.tree_map(lambda x: x[i], state.data)
+        mjx.get_data_into(d, m, one)
+        mujoco.mj_forward(m, d)
+    return scene.render(m, d, camera, width, height, renderer=renderer)
