@@ -121,14 +121,19 @@ def main(argv=None) -> int:
     # chunks of `chunk` episodes, one vmapped call each, looped on the host (compiled once for the chunk shape)
     vtick = jax.jit(jax.vmap(tick, in_axes=(0, None, 0, 0)))
 
-    def batched(dxb, T_bins, keys):
-        outs = []
-        for i in range(0, batch, chunk):
-            sl = slice(i, i + chunk)
-            outs.append(vtick(jax.tree.map(lambda x: x[sl], dxb), T_cam, T_bins[sl], keys[sl]))
-        return outs
+    # split once, untimed, by one jitted reshape and a jitted take (eager slicing would compile one kernel per
+    # distinct slice and data field)
+    n = batch // chunk
+    split = jax.jit(lambda t: jax.tree.map(lambda x: x.reshape((n, chunk) + x.shape[1:]), t))
+    take = jax.jit(lambda t, i: jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), t))
+    stacked = split((dxb, T_bins, keys))
+    chunks = [take(stacked, jnp.asarray(i, jnp.int32)) for i in range(n)]
+    jax.block_until_ready(chunks)
 
-    c, med, best = _time(batched, dxb, T_bins, keys, reps=repsb)
+    def batched(chunks):
+        return [vtick(dxc, T_cam, Tc, kc) for dxc, Tc, kc in chunks]
+
+    c, med, best = _time(batched, chunks, reps=repsb)
     res["batch_tick"] = dict(compile_s=c - med, median_s=med, min_s=best, episode_ticks_per_s=batch / med,
                              note="compile_s = first call minus the median run")
 
