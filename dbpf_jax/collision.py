@@ -233,15 +233,18 @@ def pair_blocks(panda: Panda) -> list[tuple[slice, slice]]:
 
 
 def self_distance_xyz(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
-    """self_distance for sphere centres as coordinate arrays (S, ...) -> (...), one dense block per link pair
-    (static slices instead of a gather of the P pairs: several times faster on the CPU)."""
-    r = panda.sphere_radius
+    """self_distance for sphere centres as coordinate arrays (S, ...) -> (...).
+
+    One row of a link-pair block at a time (sphere a of link A against all spheres of link B, static slices):
+    elementwise work over the batch with a running minimum, no gather of the P pairs (1.5-3x faster on the CPU
+    than a gather or whole-block reductions).
+    """
+    r = np.asarray(panda.sphere_radius)
     out = None
     for sa, sb in pair_blocks(panda):
-        dx = x[sa, None] - x[None, sb]  # (m_a, m_b, ...)
-        dy = y[sa, None] - y[None, sb]
-        dz = z[sa, None] - z[None, sb]
-        rr = (r[sa, None] + r[None, sb]).reshape(dx.shape[:2] + (1,) * (x.ndim - 1))
-        d = jnp.min(jnp.sqrt(dx * dx + dy * dy + dz * dz) - rr, axis=(0, 1))
-        out = d if out is None else jnp.minimum(out, d)
+        for a in range(sa.start, sa.stop):
+            dx, dy, dz = x[a][None] - x[sb], y[a][None] - y[sb], z[a][None] - z[sb]  # (m_b, ...)
+            rr = (r[a] + r[sb]).reshape((-1,) + (1,) * (x.ndim - 1))
+            d = jnp.min(jnp.sqrt(dx * dx + dy * dy + dz * dz) - rr, axis=0)
+            out = d if out is None else jnp.minimum(out, d)
     return out

@@ -198,3 +198,27 @@ def test_nan_observation_gives_a_flagged_safe_stop(panda, ctrl):
                                atol=1e-6)
     # episode 1 falls back to its last command (q0 at rest) and stays there
     np.testing.assert_allclose(np.asarray(cmd.q[1]), np.asarray(robot.Q_HOME), atol=1e-6)
+
+
+def test_ruckig_adapter_stays_within_franka_limits(panda):
+    from dbpf_jax.realtime import JointInterpolator
+
+    q0 = np.asarray(robot.Q_HOME)
+    it = JointInterpolator(panda, q0, scale=0.9)
+    rng = np.random.default_rng(4)
+    qs = [q0]
+    for tick in range(40):  # 50 Hz targets, some far away and some outside the limits
+        it.set_target(q0 + rng.normal(0, 0.3, 7) + (tick == 5) * 10.0, rng.normal(0, 0.5, 7))
+        for _ in range(20):
+            qs.append(it.step()[0])
+    q = np.array(qs)
+    dt = 0.001
+    v, a, j = (np.diff(q, n, axis=0) / dt ** n for n in (1, 2, 3))
+    tol = 1.02  # finite differences of a 1 kHz sampled jerk-limited profile
+    assert it.errors == 0
+    assert np.all(q >= np.asarray(panda.q_min) - 1e-9) and np.all(q <= np.asarray(panda.q_max) + 1e-9)
+    assert np.all(np.abs(v) <= 0.9 * np.asarray(panda.qd_max) * tol)
+    assert np.all(np.abs(a) <= 0.9 * np.asarray(panda.qdd_max) * tol)
+    assert np.all(np.abs(j) <= 0.9 * np.asarray(panda.qddd_max) * tol)
+    # it actually moves toward the targets (not a frozen command)
+    assert np.abs(q[-1] - q0).max() > 0.05

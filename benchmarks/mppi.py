@@ -1,0 +1,118 @@
+"""Latency and throughput of one DBPF control step (MPPI, all costs), compile time apart.
+
+Latency: one episode in closed loop (kinematic stand-in: q <- commanded q), the jitted step timed per tick with
+jax.block_until_ready on its outputs; p50 and p99 over the ticks. Throughput: the step vmapped over a batch of
+episodes, episode-ticks per second. All costs are on: pose, velocity matching, bounds, a static table, the bin's
+five cuboids at their predicted pose, and self-collision.
+
+    python benchmarks/mppi.py [--out DIR] [--full]
+
+--full is the GPU scale (K = 500 and batches up to 1,024 episodes); the default is sized for a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dbpf_jax import controller as C, mppi, robot
+from dbpf_jax.costs import CostWeights
+
+TABLE = (np.array([[0.55, 0.0, -0.05]]), np.array([[0.3, 0.4, 0.05]]))
+
+
+def make(panda, K, H=30):
+    cfg = C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K, horizon=H))
+    return C.make_controller(cfg, C.make_params(panda, "middle", 0.0, *TABLE))
+
+
+def target_pose(panda, q0, t):
+    T = np.array(robot.tool_pose(panda, jnp.asarray(q0, jnp.float32)))
+    T[:3, 3] += np.array([0.0, 0.1, 0.0]) * t
+    return T
+
+
+def latency(panda, K, ticks, H=30):
+    init, step = make(panda, K, H)
+    step = jax.jit(step)
+    q = np.asarray(robot.Q_HOME, np.float32) + np.array([-0.4, 0, 0, 0, 0, 0, 0], np.float32)
+    qd = np.zeros(7, np.float32)
+    w = CostWeights.default()
+    s = init(q, jax.random.PRNGKey(0))
+    q_start = q.copy()
+    obs = lambda k: C.make_observation(q, qd, target_pose(panda, q_start, 0.02 * k), v_bin=(0.0, 0.1, 0.0),  # noqa
+                                       bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w)
+    t0 = time.perf_counter()
+    jax.block_until_ready(step(s, obs(0)))
+    compile_s = time.perf_counter() - t0
+    lat = []
+    for k in range(ticks):
+        o = obs(k)
+        t0 = time.perf_counter()
+        s, cmd = step(s, o)
+        jax.block_until_ready(cmd)
+        lat.append(time.perf_counter() - t0)
+        q, qd = np.asarray(cmd.q), np.asarray(cmd.qd)
+    lat = np.array(lat) * 1e3
+    return {"K": K, "H": H, "compile_s": compile_s, "p50_ms": float(np.percentile(lat, 50)),
+            "p99_ms": float(np.percentile(lat, 99)), "mean_ms": float(lat.mean()), "ticks": ticks}
+
+
+def throughput(panda, K, batch, reps, H=30):
+    init, step = make(panda, K, H)
+    vstep = jax.jit(jax.vmap(step))
+    q0 = np.asarray(robot.Q_HOME, np.float32)
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(q0 + rng.normal(0, 0.1, (batch, 7)).astype(np.float32))
+    T = jnp.asarray(np.stack([target_pose(panda, q0, 0.0)] * batch), jnp.float32)
+    w = jax.tree.map(lambda a: jnp.broadcast_to(a, (batch,)), CostWeights.default())
+    obs = C.Observation(q=q, qd=jnp.zeros((batch, 7)), T_target=T, v_bin=jnp.tile(jnp.array([0.0, 0.1, 0.0]),
+                        (batch, 1)), bin_pose=jnp.tile(jnp.array([0.5, 0.05, 0.0]), (batch, 1)), weights=w,
+                        alpha_v=jnp.zeros(batch))
+    s = jax.vmap(init)(q, jax.random.split(jax.random.PRNGKey(0), batch))
+    t0 = time.perf_counter()
+    s, cmd = vstep(s, obs)
+    jax.block_until_ready(cmd)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        s, cmd = vstep(s, obs.replace(q=cmd.q, qd=cmd.qd))
+    jax.block_until_ready(cmd)
+    dt = (time.perf_counter() - t0) / reps
+    return {"K": K, "H": H, "batch": batch, "compile_s": compile_s, "step_ms": dt * 1e3,
+            "episode_ticks_per_s": batch / dt}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=None, help="folder for mppi.json")
+    ap.add_argument("--full", action="store_true", help="GPU scale: K=500, batches up to 1024")
+    args = ap.parse_args()
+    panda = robot.load_panda()
+    device = str(jax.devices()[0].device_kind if hasattr(jax.devices()[0], "device_kind") else jax.devices()[0])
+    res = {"device": device, "backend": jax.default_backend(), "latency": [], "throughput": []}
+    lat_ks = (500, 256, 128, 64) if not args.full else (500, 1000)
+    for K in lat_ks:
+        r = latency(panda, K, ticks=100 if not args.full else 500)
+        res["latency"].append(r)
+        print(f"latency  K={K:4d} H=30: p50 {r['p50_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  "
+              f"(compile {r['compile_s']:.1f} s)", flush=True)
+    tp = [(128, 4), (128, 16)] if not args.full else [(500, 1), (500, 64), (500, 256), (500, 1024), (256, 1024)]
+    for K, B in tp:
+        r = throughput(panda, K, B, reps=10 if not args.full else 50)
+        res["throughput"].append(r)
+        print(f"batch    K={K:4d} B={B:5d}: {r['step_ms']:8.2f} ms a step, {r['episode_ticks_per_s']:9.0f} "
+              f"episode-ticks/s (compile {r['compile_s']:.1f} s)", flush=True)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "mppi.json").write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
