@@ -29,8 +29,6 @@ from dbpf_jax import tam
 from dbpf_jax.paths import data_dir
 from dbpf_jax.robot import Panda
 
-WEIGHTS_FILE = "tamn.msgpack"
-META_FILE = "tamn.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +51,10 @@ class Workspace:
 
     def bounds(self) -> tuple[jax.Array, jax.Array]:
         return jnp.array([self.x[0], self.y[0], self.z[0]]), jnp.array([self.x[1], self.y[1], self.z[1]])
+
+
+# The picking region of the simulated cell (dbpf_jax/scene.py: base = world, conveyor along x at y = -0.5).
+CELL_WORKSPACE = Workspace(x=(-0.5, 0.5), y=(-0.85, -0.15), z=(0.0, 0.6))
 
 
 def sample_poses(key: jax.Array, n: int, ws: Workspace = Workspace()) -> jax.Array:
@@ -339,8 +341,9 @@ class TamnModel:
     meta: dict
 
 
-def export(run_dir: Path, dest: Path | None = None, extra: dict | None = None) -> Path:
-    """Copy the weights of a finished run to dest/tamn.msgpack (float16) and its description to dest/tamn.json."""
+def export(run_dir: Path, dest: Path | None = None, extra: dict | None = None, name: str = "tamn") -> Path:
+    """Copy the weights of a finished run to dest/<name>.msgpack (float16) and its description to
+    dest/<name>.json."""
     run_dir, dest = Path(run_dir), Path(dest or data_dir())
     run = json.loads((run_dir / "run.json").read_text())
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -351,23 +354,25 @@ def export(run_dir: Path, dest: Path | None = None, extra: dict | None = None) -
     params = flax.serialization.from_state_dict(template, {"params": full["params"]})["params"]
     dest.mkdir(parents=True, exist_ok=True)
     half = jax.tree.map(lambda a: np.asarray(a, np.float16), params)  # float16 on disk: half the size
-    (dest / WEIGHTS_FILE).write_bytes(flax.serialization.to_bytes(half))
+    (dest / f"{name}.msgpack").write_bytes(flax.serialization.to_bytes(half))
     meta = {"width": cfg.width, "depth": cfg.depth, "workspace": run["workspace"], "n_poses": run["n_poses"],
             "train": run["train"], "summary": summary, "tam": _as_dict(tam.TamConfig()), **(extra or {})}
-    (dest / META_FILE).write_text(json.dumps(meta, indent=1))
-    return dest / WEIGHTS_FILE
+    (dest / f"{name}.json").write_text(json.dumps(meta, indent=1))
+    return dest / f"{name}.msgpack"
 
 
-def load_tamn(path: Path | None = None) -> TamnModel:
-    """The shipped TAMN (dbpf_jax/data/tamn.*), or the one exported to folder ``path``."""
+def load_tamn(path: Path | None = None, name: str = "tamn") -> TamnModel:
+    """A TAMN exported to folder ``path`` as <name>.msgpack + <name>.json; by default the shipped one
+    (dbpf_jax/data/tamn.*, trained on ``Workspace()``). ``name="tamn_cell"``: the shipped one for the simulated
+    cell's picking region (``CELL_WORKSPACE``)."""
     d = Path(path or data_dir())
-    if not (d / WEIGHTS_FILE).exists():
-        raise FileNotFoundError(f"{d / WEIGHTS_FILE} not found: run `dbpf train-tamn` or reinstall dbpf-jax")
-    meta = json.loads((d / META_FILE).read_text())
+    if not (d / f"{name}.msgpack").exists():
+        raise FileNotFoundError(f"{d / (name + '.msgpack')} not found: run `dbpf train-tamn` or reinstall dbpf-jax")
+    meta = json.loads((d / f"{name}.json").read_text())
     ws = Workspace(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["workspace"].items()})
     model = TAMN(meta["width"], meta["depth"])
     template = model.init(jax.random.PRNGKey(0), jnp.zeros((1, N_INPUTS)))["params"]
-    params = flax.serialization.from_bytes(template, (d / WEIGHTS_FILE).read_bytes())
+    params = flax.serialization.from_bytes(template, (d / f"{name}.msgpack").read_bytes())
     params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
     return TamnModel(params=params, width=meta["width"], depth=meta["depth"], workspace=ws, meta=meta)
 
