@@ -128,6 +128,18 @@ def lookup(scores: jax.Array, n: jax.Array, kappa: jax.Array, dirs: jax.Array | 
     return jnp.sum(w * scores, axis=-1)
 
 
+def _check_shapes(cands: Candidates, T_t, T_prev, v_bin) -> None:
+    """Shapes are static: a wrong one is a caller's bug, reported at trace time with the field's name."""
+    n = cands.position.shape[0] if cands.position.ndim == 2 else -1
+    want = {"cands.position": (cands.position.shape, (n, 3)), "cands.normal": (cands.normal.shape, (n, 3)),
+            "cands.score": (cands.score.shape, (n,)), "cands.valid": (cands.valid.shape, (n,)),
+            "T_world_tool_t": (jnp.shape(T_t), (4, 4)), "T_prev": (jnp.shape(T_prev), (4, 4)),
+            "v_bin": (jnp.shape(v_bin), (3,))}
+    for name, (got, shape) in want.items():
+        if tuple(got) != shape or n < 1:
+            raise ValueError(f"select_pose: {name} must have shape {shape} (N >= 1 candidates), got {tuple(got)}")
+
+
 def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t: jax.Array,
                 T_prev: jax.Array, has_prev: jax.Array, v_bin: jax.Array, alpha_v: jax.Array) -> Selection:
     """Eq. 4 over a candidate set and its argmax. Pure and jittable; vmap it over episodes.
@@ -141,6 +153,7 @@ def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t:
         has_prev: () bool, an s_{t-1} exists (else the consistency term is 0).
         v_bin: (3,) bin velocity (m/s); alpha_v: () approach speed of Eq. 10 (m/s).
     """
+    _check_shapes(cands, T_world_tool_t, T_prev, v_bin)
     finite = (jnp.all(jnp.isfinite(cands.position), -1) & jnp.all(jnp.isfinite(cands.normal), -1)
               & jnp.isfinite(cands.score))
     valid = cands.valid & finite

@@ -164,3 +164,12 @@ def test_vmap_over_episodes_and_weights_do_not_recompile():
     np.testing.assert_array_equal(f(only_z.params(), c, T_t).index, pos[..., 2].argmax(1))
     f(SelectConfig().params(), c, T_t)
     assert f._cache_size() == 1
+
+
+def test_wrong_shapes_are_reported_by_field_name():
+    c = cands(np.zeros((3, 3)), np.zeros(3))
+    with pytest.raises(ValueError, match="cands.score"):
+        select_pose(SelectConfig().params(), const_scorer, c.replace(score=jnp.zeros(4)), jnp.eye(4), jnp.eye(4),
+                    False, jnp.zeros(3), 0.05)
+    with pytest.raises(ValueError, match="v_bin"):
+        select_pose(SelectConfig().params(), const_scorer, c, jnp.eye(4), jnp.eye(4), False, jnp.zeros(2), 0.05)
