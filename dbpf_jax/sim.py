@@ -495,6 +495,11 @@ def stack_params(params: list[Params]) -> tuple[Params, Params]:
     shared (None), as MuJoCo Playground's randomisation does. Use
     jax.vmap(step, in_axes=(in_axes, 0, 0))(params_batch, states, commands).
     """
+    # the bounding radii used by MJX's broad phase are static; the largest one is valid for every scenario
+    rb = [getattr(q.mx._impl, "geom_rbound_hfield", None) for q in params]
+    if rb[0] is not None and all(np.shape(r) == np.shape(rb[0]) for r in rb):
+        r_max = np.max(np.stack(rb), axis=0)
+        params = [q.replace(mx=q.mx.replace(_impl=q.mx._impl.replace(geom_rbound_hfield=r_max))) for q in params]
     base = params[0]
     for q in params[1:]:
         if jax.tree_util.tree_structure(q) != jax.tree_util.tree_structure(base):
@@ -545,6 +550,7 @@ def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float =
     rim = float(scene.BIN_Z + env.scene.scenario.bin_size[2])
     q_cmd = jnp.tile(jnp.asarray(robot.Q_HOME, jnp.float32), (B, 1))
     dt = env.params.dt * env.params.substeps
+    max_step = 1.0 * dt
     z_off = np.full(B, hover)  # height of the cup above the object's top
     phase = np.zeros(B, int)  # 0 approach/hover, 1 descend, 2 lift
     for t in range(n_ticks):
@@ -553,7 +559,7 @@ def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float =
         attached = np.asarray(obs["attached"]) >= 0
         T = np.asarray(fk(q_cmd))
         above = np.linalg.norm(T[:, :2, 3] - p_obj[:, :2], axis=1) < 0.01
-        phase = np.where((phase == 0) & above & (t > 40), 1, phase)
+        phase = np.where((phase == 0) & above & (t > 10), 1, phase)
         phase = np.where(attached, 2, phase)
         z_off = np.where(phase == 1, np.maximum(z_off - speed * dt, -0.01), z_off)
         p_d = p_obj + np.array([0, 0, half_z])[None] + z_off[:, None] * np.array([0, 0, 1.0])
@@ -561,8 +567,7 @@ def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float =
         p_d[:, 2] = np.where(phase == 2, lift_z, p_d[:, 2])
         p_d[:, :2] = np.where((phase == 2)[:, None], T[:, :2, 3], p_d[:, :2])
         q_new = step_ik(q_cmd, jnp.asarray(p_d, jnp.float32), R_down)
-        if t < 40:  # ease in from the home pose
-            q_new = q_cmd + (q_new - q_cmd) * 0.25
+        q_new = q_cmd + jnp.clip(q_new - q_cmd, -max_step, max_step)  # 1 rad/s: the servos never saturate
         cmd = Command(q=q_new, qd=(q_new - q_cmd) / dt, vacuum=jnp.asarray(phase >= 1))
         q_cmd = q_new
         if commands_out is not None:

@@ -23,6 +23,10 @@ from dbpf_jax.sim import (Command, EnvConfig, Metrics, Physics, Tick, arm_ctrl, 
                           initial_qpos, make_params, post_tick)
 
 
+_BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                 mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL)
+
+
 @flax.struct.dataclass
 class CpuState:
     """Batched host state. `datas`/`models` are per-episode C MuJoCo objects (not a pytree leaf); `tick` holds
@@ -93,9 +97,13 @@ class CpuEnv:
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         backup = np.empty(mujoco.mj_stateSize(m, spec))
         mujoco.mj_getState(m, d, backup, spec)
+        warned0 = sum(d.warning[w].number for w in _BAD_WARNINGS)
         for _ in range(self.params.substeps):
             mujoco.mj_step(m, d)
-        bad = not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)) and np.abs(d.qvel).max() < 1e3)
+        # MuJoCo resets the data by itself on NaN/inf (and warns): count such a reset as a blow-up too
+        warned = sum(d.warning[w].number for w in _BAD_WARNINGS)
+        bad = warned > warned0 or not (
+            np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)) and np.abs(d.qvel).max() < 1e3)
         if bad:
             mujoco.mj_setState(m, d, backup, spec)
             mujoco.mj_forward(m, d)

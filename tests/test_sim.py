@@ -1,0 +1,175 @@
+"""The environment: geometry query, motion profiles, suction pick, collision metric, NaN masking, and the
+MJX back end against the C MuJoCo back end."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dbpf_jax import robot, scene, sim
+
+PICK = scene.Scenario(n_objects=1, motion="static", n_layouts=1)
+
+
+@pytest.fixture(scope="module")
+def cpu_env():
+    return sim.make_env(PICK, "cpu")
+
+
+@pytest.fixture(scope="module")
+def cpu_pick(cpu_env):
+    """The scripted picker on the C MuJoCo back end: final state, commands, per-tick observations."""
+    cmds, obs = [], []
+    st = sim.scripted_pick(cpu_env, jax.random.split(jax.random.PRNGKey(0), 2), n_ticks=230, commands_out=cmds,
+                           on_tick=lambda t, s: obs.append(cpu_env.observe_batch(s)))
+    return st, cmds, obs
+
+
+def test_capsule_box_distance_matches_dense_sampling():
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(-0.3, 0.3, (6, 3)), rng.uniform(-0.3, 0.3, (6, 3))
+    r = rng.uniform(0.01, 0.05, 6)
+    c, h = rng.uniform(-0.2, 0.2, (4, 3)), rng.uniform(0.02, 0.15, (4, 3))
+    R = np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(4)])
+    got = np.asarray(sim.capsule_box_distance(*(jnp.asarray(x, jnp.float32) for x in (a, b, r, c, R, h))))
+    t = np.linspace(0, 1, 4001)
+    for i in range(6):
+        pts = a[i] + t[:, None] * (b[i] - a[i])
+        for j in range(4):
+            q = np.abs((pts - c[j]) @ R[j]) - h[j]
+            sdf = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
+            assert got[i, j] == pytest.approx(sdf.min() - r[i], abs=2e-4)
+
+
+def _params(motion, speed):
+    return sim.make_params(scene.build_scene(scene.Scenario(n_objects=1, motion=motion, speed=speed, n_layouts=1)))
+
+
+def test_motion_profiles():
+    key = jax.random.PRNGKey(1)
+    p = _params("constant", 0.08)
+    tick = sim.init_tick(p, key, jnp.float32(-0.5))
+    np.testing.assert_allclose(sim.bin_velocity(p, tick, 3.0, jnp.array([-0.2, -0.5])), [0.08, 0.0])
+    p = _params("varying", (0.06, 0.10))
+    tick = sim.init_tick(p, key, jnp.float32(-0.5))
+    v = np.array([sim.bin_velocity(p, tick, t, jnp.zeros(2)) for t in np.arange(0, 20, 0.25)])
+    assert np.all((v[:, 0] >= 0.06 - 1e-6) & (v[:, 0] <= 0.10 + 1e-6)) and v[:, 0].std() > 0.005
+    p = _params("dynamic_to_static", 0.08)
+    tick = sim.init_tick(p, key, jnp.float32(-0.5))
+    assert float(sim.bin_velocity(p, tick, 1.0, jnp.array([-0.5, -0.5]))[0]) == pytest.approx(0.08)
+    assert float(sim.bin_velocity(p, tick, 9.0, jnp.array([0.0, -0.5]))[0]) == 0.0
+    p = _params("disturbed", 0.0)
+    tick = sim.init_tick(p, key, jnp.float32(0.0))
+    ts = np.arange(0, 30, 0.02)
+    assert not np.any(np.array([sim.bin_velocity(p, tick, t, jnp.zeros(2)) for t in ts[::25]]))  # robot idle
+    tick = tick.replace(t_robot_start=jnp.float32(1.0))
+    v = np.array(jax.vmap(lambda t: sim.bin_velocity(p, tick, t, jnp.zeros(2)))(jnp.asarray(ts)))
+    assert not np.any(v[ts < 1.0 + p.cfg.push_delay[0]]) and np.abs(v).max() > 0.02
+    offset = np.cumsum(v * 0.02, axis=0)
+    assert np.abs(offset[:, 1]).max() <= p.cfg.push_y_max + 0.005
+
+
+def test_conveyor_carries_bin_and_objects_and_records_entry():
+    env = sim.make_env(scene.Scenario(n_objects=3, motion="constant", speed=0.08, n_layouts=1), "cpu")
+    st = env.reset_batch(jax.random.split(jax.random.PRNGKey(2), 1))
+    x0 = env.observe_batch(st)["bin_pose"][0, 0]
+    hold = sim.Command(q=jnp.asarray(robot.Q_HOME)[None], qd=jnp.zeros((1, 7)), vacuum=jnp.zeros(1, bool))
+    for _ in range(170):
+        st = env.step_batch(st, hold)
+    obs = env.observe_batch(st)
+    assert obs["bin_vel"][0, 0] == pytest.approx(0.08, abs=1e-3)
+    v_obj = np.array([st.datas[0].qvel[a] for a in env.ids["obj_dof"]])  # x velocity of each free joint
+    assert v_obj[0] == pytest.approx(0.08, abs=2e-3)  # the box rides; the capsule and sphere may roll a little
+    rel = np.array([st.datas[0].qpos[a:a + 3] for a in env.ids["obj_qpos"]]) - st.datas[0].xpos[env.ids["bin_body"]]
+    lo, hi = scene.bins.bin_interior(env.scene.scenario.bin_size)
+    assert np.all(rel[:, :2] > lo[:2]) and np.all(rel[:, :2] < hi[:2])
+    t_enter = float(env.metrics(st).t_enter[0])
+    assert t_enter == pytest.approx((-scene.PICK_HALF_X - x0) / 0.08, abs=0.05)
+
+
+def test_scripted_pick_succeeds_on_cpu(cpu_pick):
+    st, _, obs = cpu_pick
+    m = st.tick.metrics
+    assert np.all(m.success) and np.all(m.picked == 0) and not np.any(m.collision) and not np.any(m.unstable)
+    assert np.all(np.isfinite(m.t_lift)) and np.all(m.t_enter == 0.0)
+    attached = np.array([o["attached"] for o in obs])  # (T, B)
+    first = np.argmax(attached[:, 0] >= 0)
+    force = np.array([o["contact_force"][0] for o in obs])
+    assert force[first - 3:first + 1].max() > 1.0  # the cup pressed on the object before it attached
+    assert np.all(force[: first - 10] < 0.5)
+
+
+def test_no_attachment_without_vacuum(cpu_env, cpu_pick):
+    _, cmds, _ = cpu_pick
+    st = cpu_env.reset_batch(jax.random.split(jax.random.PRNGKey(0), 2))
+    for c in cmds[:140]:
+        st = cpu_env.step_batch(st, c.replace(vacuum=jnp.zeros_like(c.vacuum)))
+    assert np.all(np.asarray(st.tick.attached) == -1)
+
+
+def test_driving_into_the_bin_wall_is_a_collision(cpu_env, panda):
+    st = cpu_env.reset_batch(jax.random.split(jax.random.PRNGKey(3), 1))
+    bin_xy = cpu_env.observe_batch(st)["bin_pose"][0, :2]
+    l, w, h = PICK.bin_size
+    target = jnp.array([bin_xy[0] + l / 2, bin_xy[1], scene.BIN_Z + h / 2], jnp.float32)  # inside the +x wall
+    R_down = jnp.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    ik = jax.jit(lambda q, p: sim._ik_step(panda, q, p, R_down))
+    q = jnp.asarray(robot.Q_HOME, jnp.float32)
+    for t in range(150):
+        q_new = ik(q, q.dtype.type(1.0) * target)
+        q_new = q + jnp.clip(q_new - q, -0.02, 0.02)
+        st = cpu_env.step_batch(st, sim.Command(q=q_new[None], qd=((q_new - q) / 0.02)[None], vacuum=jnp.zeros(1, bool)))
+        q = q_new
+    m = cpu_env.metrics(st)
+    assert bool(m.collision[0]) and np.isfinite(m.t_collision[0]) and not bool(m.success[0])
+
+
+def test_blow_up_is_masked_per_episode(cpu_env):
+    st = cpu_env.reset_batch(jax.random.split(jax.random.PRNGKey(4), 2))
+    st.datas[1].qvel[:] = np.nan
+    hold = sim.Command(q=jnp.tile(jnp.asarray(robot.Q_HOME), (2, 1)), qd=jnp.zeros((2, 7)), vacuum=jnp.zeros(2, bool))
+    st = cpu_env.step_batch(st, hold)
+    st = cpu_env.step_batch(st, hold)
+    m = cpu_env.metrics(st)
+    assert list(np.asarray(m.unstable)) == [False, True]
+    assert np.all(np.isfinite(st.datas[0].qpos)) and float(st.datas[0].time) == pytest.approx(0.04, abs=1e-6)
+
+
+def test_stack_params_batches_only_what_differs():
+    a = sim.make_params(scene.build_scene(scene.Scenario(bin="middle", n_objects=2, n_layouts=1)))
+    b = sim.make_params(scene.build_scene(scene.Scenario(bin="large", n_objects=2, n_layouts=1)))
+    batch, axes = sim.stack_params([a, b])
+    assert axes.mx.geom_size == 0 and batch.mx.geom_size.shape[0] == 2 and axes.kp is None
+    assert axes.rim_z == 0 and axes.motion is None
+    with pytest.raises(ValueError, match="structure"):
+        sim.stack_params([a, sim.make_params(scene.build_scene(scene.Scenario(n_objects=3, n_layouts=1)))])
+
+
+def test_mjx_agrees_with_cpu_and_masks_nan(cpu_pick):
+    """Replay the first ticks of the CPU pick on MJX (batch 2; episode 1 gets a NaN target at tick 2)."""
+    _, cmds, obs = cpu_pick
+    T = 4
+    env = sim.make_env(PICK, "mjx")
+    C = jax.tree_util.tree_map(lambda *x: jnp.stack(x, 1), *cmds[:T])  # (B, T, ...)
+    C = C.replace(q=C.q.at[1, 2].set(jnp.nan))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    st, q = jax.jit(jax.vmap(lambda k, c: sim.replay(env.params, k, c)))(keys, C)
+    q_cpu = np.array([o["q"][0] for o in obs[:T]])
+    np.testing.assert_allclose(np.asarray(q[0]), q_cpu, atol=2e-3)
+    m = st.tick.metrics
+    assert list(np.asarray(m.unstable)) == [False, True]
+    np.testing.assert_allclose(np.asarray(q[1, 3]), np.asarray(q[1, 1]))  # frozen after the blow-up
+
+
+@pytest.mark.skipif(not os.environ.get("DBPF_SLOW_TESTS"), reason="MJX on a CPU: ~200 ticks, minutes; set DBPF_SLOW_TESTS=1")
+def test_scripted_pick_same_outcome_on_mjx(cpu_pick):
+    st_cpu, cmds, _ = cpu_pick
+    env = sim.make_env(PICK, "mjx")
+    C = jax.tree_util.tree_map(lambda *x: jnp.stack(x)[:, 0], *cmds)
+    st, _ = jax.jit(lambda k, c: sim.replay(env.params, k, c))(jax.random.PRNGKey(0), C)
+    st = jax.tree_util.tree_map(lambda x: x, st)
+    m, mc = st.tick.metrics, st_cpu.tick.metrics
+    assert bool(m.success) and int(m.picked) == int(mc.picked[0]) and not bool(m.collision)
+    assert float(m.t_lift) == pytest.approx(float(mc.t_lift[0]), abs=0.1)
