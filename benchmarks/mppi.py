@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -96,7 +97,8 @@ def main():
     args = ap.parse_args()
     panda = robot.load_panda()
     device = str(jax.devices()[0].device_kind if hasattr(jax.devices()[0], "device_kind") else jax.devices()[0])
-    res = {"device": device, "backend": jax.default_backend(), "latency": [], "throughput": []}
+    res = {"device": device, "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
+           "load_avg_start": os.getloadavg()[0], "latency": [], "throughput": []}
     lat_ks = (500, 256, 128, 64) if not args.full else (500, 1000)
     for K in lat_ks:
         r = latency(panda, K, ticks=100 if not args.full else 500)
@@ -109,6 +111,9 @@ def main():
         res["throughput"].append(r)
         print(f"batch    K={K:4d} B={B:5d}: {r['step_ms']:8.2f} ms a step, {r['episode_ticks_per_s']:9.0f} "
               f"episode-ticks/s (compile {r['compile_s']:.1f} s)", flush=True)
+    res["load_avg_end"] = os.getloadavg()[0]
+    print(f"device {device}; 1-min load average {res['load_avg_start']:.1f} -> {res['load_avg_end']:.1f} "
+          f"on {os.cpu_count()} cores (other processes share the CPU: wall-clock times include their load)")
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "mppi.json").write_text(json.dumps(res, indent=2))

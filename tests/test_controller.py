@@ -12,7 +12,7 @@ import pytest
 from dbpf_jax import collision, controller as C, mppi, robot
 from dbpf_jax.costs import CostWeights
 
-K = 128  # samples: the smallest K that passes the tracking tests on the 2-core CPU (benchmarks/README.md)
+K = 128  # samples: passes every closed-loop test here; K = 96 tracks but is too slow over the bin wall
 DT = 0.02
 BIN_POSE = np.array([0.5, 0.05, 0.0])
 TABLE = (np.array([[0.55, 0.0, -0.05]]), np.array([[0.3, 0.4, 0.05]]))  # top at z = 0, clear of the base
