@@ -97,6 +97,7 @@ class Episodes:
         self.env_cam = m.camera("env").id
         self.wrist_cam = m.camera("wrist").id
         self.bin_body = int(self.ids["bin_body"])
+        self.flange_body = m.body("flange").id  # carries the camera housing the rays start in
 
     # ------------------------------------------------------------------------------------------- results
     def results(self, metrics, modes_max, n_ticks_run) -> list[TrialResult]:
@@ -174,7 +175,7 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False):
         if depth_tick:
             for i, (m, d) in enumerate(zip(models, datas)):
                 Tc = sensors.camera_pose_from_data(d.cam_xpos[ep.wrist_cam], d.cam_xmat[ep.wrist_cam])
-                depth[i] = sensors.depth_image_mujoco(m, d, Tc, cfg.intr)
+                depth[i] = sensors.depth_image_mujoco(m, d, Tc, cfg.intr, bodyexclude=ep.flange_body)
             ks = jax.vmap(lambda kk: jax.random.fold_in(kk, 100000 + k))(k_sens)
             depth_in = noise(jnp.asarray(depth), ks)
         else:
