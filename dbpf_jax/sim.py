@@ -567,7 +567,8 @@ def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float =
         p_d[:, 2] = np.where(phase == 2, lift_z, p_d[:, 2])
         p_d[:, :2] = np.where((phase == 2)[:, None], T[:, :2, 3], p_d[:, :2])
         q_new = step_ik(q_cmd, jnp.asarray(p_d, jnp.float32), R_down)
-        q_new = q_cmd + jnp.clip(q_new - q_cmd, -max_step, max_step)  # 1 rad/s: the servos never saturate
+        lim = max_step * min(1.0, 0.04 * (t + 1))  # speed ramps to 1 rad/s over 0.5 s: servos stay unsaturated
+        q_new = q_cmd + jnp.clip(q_new - q_cmd, -lim, lim)
         cmd = Command(q=q_new, qd=(q_new - q_cmd) / dt, vacuum=jnp.asarray(phase >= 1))
         q_cmd = q_new
         if commands_out is not None:

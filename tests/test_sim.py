@@ -22,7 +22,7 @@ def cpu_env():
 def cpu_pick(cpu_env):
     """The scripted picker on the C MuJoCo back end: final state, commands, per-tick observations."""
     cmds, obs = [], []
-    st = sim.scripted_pick(cpu_env, jax.random.split(jax.random.PRNGKey(0), 2), n_ticks=230, commands_out=cmds,
+    st = sim.scripted_pick(cpu_env, jax.random.split(jax.random.PRNGKey(0), 2), n_ticks=250, commands_out=cmds,
                            on_tick=lambda t, s: obs.append(cpu_env.observe_batch(s)))
     return st, cmds, obs
 
@@ -157,7 +157,7 @@ def test_mjx_agrees_with_cpu_and_masks_nan(cpu_pick):
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     st, q = jax.jit(jax.vmap(lambda k, c: sim.replay(env.params, k, c)))(keys, C)
     q_cpu = np.array([o["q"][0] for o in obs[:T]])
-    np.testing.assert_allclose(np.asarray(q[0]), q_cpu, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(q[0]), q_cpu, atol=1e-3)
     m = st.tick.metrics
     assert list(np.asarray(m.unstable)) == [False, True]
     np.testing.assert_allclose(np.asarray(q[1, 3]), np.asarray(q[1, 1]))  # frozen after the blow-up
