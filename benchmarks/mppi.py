@@ -52,16 +52,18 @@ def latency(panda, K, ticks, H=30):
     t0 = time.perf_counter()
     jax.block_until_ready(step(s, obs(0)))
     compile_s = time.perf_counter() - t0
-    lat = []
+    lat, cpu = [], []
     for k in range(ticks):
         o = obs(k)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         s, cmd = step(s, o)
         jax.block_until_ready(cmd)
         lat.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         q, qd = np.asarray(cmd.q), np.asarray(cmd.qd)
-    lat = np.array(lat) * 1e3
-    return {"K": K, "H": H, "compile_s": compile_s, "p50_ms": float(np.percentile(lat, 50)),
+    lat, cpu = np.array(lat) * 1e3, np.array(cpu) * 1e3
+    return {"K": K, "H": H, "compile_s": compile_s, "cpu_p50_ms": float(np.percentile(cpu, 50)),
+            "cpu_p99_ms": float(np.percentile(cpu, 99)), "p50_ms": float(np.percentile(lat, 50)),
             "p99_ms": float(np.percentile(lat, 99)), "mean_ms": float(lat.mean()), "ticks": ticks}
 
 
@@ -94,18 +96,19 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=None, help="folder for mppi.json")
     ap.add_argument("--full", action="store_true", help="GPU scale: K=500, batches up to 1024")
+    ap.add_argument("--samples", type=int, nargs="*", help="latency only for these K (skips the batch runs)")
     args = ap.parse_args()
     panda = robot.load_panda()
     device = str(jax.devices()[0].device_kind if hasattr(jax.devices()[0], "device_kind") else jax.devices()[0])
     res = {"device": device, "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
            "load_avg_start": os.getloadavg()[0], "latency": [], "throughput": []}
-    lat_ks = (500, 256, 128, 64) if not args.full else (500, 1000)
+    lat_ks = tuple(args.samples) if args.samples else ((500, 256, 128, 64) if not args.full else (500, 1000))
     for K in lat_ks:
         r = latency(panda, K, ticks=100 if not args.full else 500)
         res["latency"].append(r)
         print(f"latency  K={K:4d} H=30: p50 {r['p50_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  "
-              f"(compile {r['compile_s']:.1f} s)", flush=True)
-    tp = [(128, 4), (128, 16)] if not args.full else [(500, 1), (500, 64), (500, 256), (500, 1024), (256, 1024)]
+              f"CPU time p50 {r['cpu_p50_ms']:7.2f} ms (compile {r['compile_s']:.1f} s)", flush=True)
+    tp = [] if args.samples else [(128, 4), (128, 16)] if not args.full else [(500, 1), (500, 64), (500, 256), (500, 1024), (256, 1024)]
     for K, B in tp:
         r = throughput(panda, K, B, reps=10 if not args.full else 50)
         res["throughput"].append(r)
