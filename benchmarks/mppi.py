@@ -108,7 +108,8 @@ def main():
         res["latency"].append(r)
         print(f"latency  K={K:4d} H=30: p50 {r['p50_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  "
               f"CPU time p50 {r['cpu_p50_ms']:7.2f} ms (compile {r['compile_s']:.1f} s)", flush=True)
-    tp = [] if args.samples else [(128, 4), (128, 16)] if not args.full else [(500, 1), (500, 64), (500, 256), (500, 1024), (256, 1024)]
+    tp_full = [(500, 1), (500, 64), (500, 256), (500, 1024), (256, 1024)]
+    tp = [] if args.samples else [(128, 4), (128, 16)] if not args.full else tp_full
     for K, B in tp:
         r = throughput(panda, K, B, reps=10 if not args.full else 50)
         res["throughput"].append(r)

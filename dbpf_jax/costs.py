@@ -86,7 +86,8 @@ def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
 
     The joint chain is a `lax.scan` over the 7 joints whose carry is the link frame as arrays (3, 3, N) and
     (3, N): each joint is a handful of elementwise operations over all N states, and every link frame is
-    materialised once (an unrolled chain let XLA refuse the chain into every consumer, 10-30x slower on the CPU).
+    materialised once (an unrolled chain let XLA fuse the whole chain into every consumer, 10-30x slower on
+    the CPU).
 
     Args:
         panda: the model; sphere_link must be sorted.

@@ -39,7 +39,8 @@ def arm_mjcf(panda: robot.Panda, kp: float = 4000.0, kv: float = 200.0) -> str:
     """MJCF of the Panda chain: hinge joints with the Franka ranges, sphere geoms, and per joint a PD servo
     tracking the commanded position and velocity (position actuators kp, velocity actuators kv)."""
     Tp, axis = np.asarray(panda.T_parent_joint, float), np.asarray(panda.axis)
-    link, centre, radius = (np.asarray(a) for a in (panda.sphere_link, panda.sphere_center, panda.sphere_radius))
+    link, centre = np.asarray(panda.sphere_link), np.asarray(panda.sphere_center)
+    radius = np.asarray(panda.sphere_radius)
     lo, hi = np.asarray(panda.q_min), np.asarray(panda.q_max)
 
     def geoms(li):
@@ -53,7 +54,8 @@ def arm_mjcf(panda: robot.Panda, kp: float = 4000.0, kv: float = 200.0) -> str:
                 f"damping='1' armature='0.1'/>{geoms(i + 1)}{body}</body>")
     acts = "".join(f"<position joint='j{i + 1}' kp='{kp:g}'/>" for i in range(7))
     acts += "".join(f"<velocity joint='j{i + 1}' kv='{kv:g}'/>" for i in range(7))
-    return (f"<mujoco model='panda_spheres'><compiler angle='radian'/><option timestep='0.001' integrator='implicitfast'/>"
+    return (f"<mujoco model='panda_spheres'><compiler angle='radian'/>"
+            f"<option timestep='0.001' integrator='implicitfast'/>"
             f"<default><geom contype='0' conaffinity='0' density='1000'/></default>"
             f"<worldbody><body name='link0' {_pose_attr(np.asarray(panda.T_world_base))}>{geoms(0)}{body}</body>"
             f"</worldbody><actuator>{acts}</actuator></mujoco>")

@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-import pytest
 
 from dbpf_jax import collision, costs, robot
 
@@ -61,11 +60,12 @@ def test_sdf_gradient_matches_finite_differences():
     boxes = collision.make_cuboids([[0.1, 0.0, 0.2], [0.5, 0.3, 0.0]], [[0.2, 0.1, 0.15], [0.05, 0.3, 0.1]],
                                    np.stack([R, np.eye(3)]))
     f = lambda p: collision.scene_sdf(boxes, p)  # noqa: E731
-    g = jax.grad(lambda p: f(p))
+    g = jax.jit(jax.grad(f))
     rng = np.random.default_rng(1)
     pts = rng.uniform(-0.4, 0.8, (60, 3))
     h = 1e-4
-    f64 = lambda p: np.asarray(collision.scene_sdf(boxes, jnp.asarray(p, jnp.float32)))  # noqa: E731
+    fj = jax.jit(f)
+    f64 = lambda p: np.asarray(fj(jnp.asarray(p, jnp.float32)), np.float64)  # noqa: E731
     for p in pts:
         fd = np.array([(f64(p + h * e) - f64(p - h * e)) / (2 * h) for e in np.eye(3)])
         an = np.asarray(g(jnp.asarray(p, jnp.float32)))
@@ -80,17 +80,15 @@ def test_coordinate_array_kinematics_match_robot(panda):
     rng = np.random.default_rng(2)
     q = rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), (20, 7)).astype(np.float32)
     qd = rng.normal(size=(20, 7)).astype(np.float32)
-    arm = costs.arm_state(panda, jnp.asarray(q.T), jnp.asarray(qd.T))
-    for k in range(20):
-        T = np.asarray(robot.tool_pose(panda, jnp.asarray(q[k])))
-        J = np.asarray(robot.jacobian(panda, jnp.asarray(q[k])))
-        X = np.asarray(robot.sphere_positions(panda, jnp.asarray(q[k])))
-        np.testing.assert_allclose(np.asarray(arm.p_tool[:, k]), T[:3, 3], atol=2e-6)
-        np.testing.assert_allclose(np.asarray(arm.R_tool[:, :, k]), T[:3, :3], atol=2e-6)
-        np.testing.assert_allclose(np.asarray(arm.v_tool[:, k]), J[:3] @ qd[k], atol=1e-5)
-        np.testing.assert_allclose(np.asarray(arm.spheres[:, :, k]).T, X, atol=2e-6)
-    d_blocks = np.asarray(collision.self_distance_xyz(panda, *arm.spheres))
-    d_pairs = np.array([float(robot.self_collision_distance(panda, jnp.asarray(qk))) for qk in q])
+    arm = jax.jit(lambda a, b: costs.arm_state(panda, a, b))(jnp.asarray(q.T), jnp.asarray(qd.T))
+    ref = jax.jit(jax.vmap(lambda a: (robot.tool_pose(panda, a), robot.jacobian(panda, a),
+                                      robot.sphere_positions(panda, a), robot.self_collision_distance(panda, a))))
+    T, J, X, d_pairs = (np.asarray(v) for v in ref(jnp.asarray(q)))
+    np.testing.assert_allclose(np.moveaxis(np.asarray(arm.p_tool), -1, 0), T[:, :3, 3], atol=2e-6)
+    np.testing.assert_allclose(np.moveaxis(np.asarray(arm.R_tool), -1, 0), T[:, :3, :3], atol=2e-6)
+    np.testing.assert_allclose(np.asarray(arm.v_tool).T, np.einsum("kij,kj->ki", J[:, :3], qd), atol=1e-5)
+    np.testing.assert_allclose(np.moveaxis(np.asarray(arm.spheres), -1, 0), np.swapaxes(X, 1, 2), atol=2e-6)
+    d_blocks = np.asarray(jax.jit(lambda s: collision.self_distance_xyz(panda, *s))(arm.spheres))
     np.testing.assert_allclose(d_blocks, d_pairs, atol=2e-6)
 
 
@@ -99,10 +97,11 @@ def _sphere_mjcf(panda) -> str:
     def pose_attr(T):
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, np.asarray(T[:3, :3], np.float64).ravel())
-        return f'pos="{T[0, 3]:.9g} {T[1, 3]:.9g} {T[2, 3]:.9g}" quat="{quat[0]:.9g} {quat[1]:.9g} {quat[2]:.9g} {quat[3]:.9g}"'
+        return 'pos="{:.9g} {:.9g} {:.9g}" quat="{:.9g} {:.9g} {:.9g} {:.9g}"'.format(*T[:3, 3], *quat)
 
     Tp, axis = np.asarray(panda.T_parent_joint, np.float64), np.asarray(panda.axis)
-    link, centre, radius = np.asarray(panda.sphere_link), np.asarray(panda.sphere_center), np.asarray(panda.sphere_radius)
+    link, centre = np.asarray(panda.sphere_link), np.asarray(panda.sphere_center)
+    radius = np.asarray(panda.sphere_radius)
 
     def geoms(l):
         return "".join(f'<geom name="s{s}" type="sphere" size="{radius[s]:.9g}" pos="{centre[s, 0]:.9g} '
@@ -136,3 +135,33 @@ def test_self_collision_matches_mujoco(panda):
         assert abs(ours - ref) < 1e-5, (q, ours, ref)
         signs.append(ref < 0)
     assert any(signs) and not all(signs)  # configurations in and out of collision
+
+
+def test_cost_terms_closed_form(panda):
+    from dbpf_jax import poses
+
+    rng = np.random.default_rng(5)
+    Ra = np.stack([rot(rng.normal(size=3), rng.uniform(0, 3)) for _ in range(8)])
+    Rb = rot([0.2, 1.0, -0.3], 1.1)
+    pa, pb = rng.normal(size=(8, 3)), rng.normal(size=3)
+    Ta = np.tile(np.eye(4), (8, 1, 1))
+    Ta[:, :3, :3], Ta[:, :3, 3] = Ra, pa
+    Tb = np.eye(4)
+    Tb[:3, :3], Tb[:3, 3] = Rb, pb
+    ref = np.asarray(poses.pose_distance(jnp.asarray(Ta, jnp.float32), jnp.asarray(Tb, jnp.float32), 15.0, 100.0))
+    got = np.asarray(costs.pose_cost(jnp.asarray(np.moveaxis(Ra, 0, -1), jnp.float32),
+                                     jnp.asarray(pa.T, jnp.float32), jnp.asarray(Rb, jnp.float32),
+                                     jnp.asarray(pb[:, None], jnp.float32), 15.0, 100.0))
+    np.testing.assert_allclose(got, ref, rtol=1e-4)  # Eq. 8
+    # Eq. 10-11: v_ref = v_bin + alpha_v N_z, L1 norm
+    v_ref = np.asarray(costs.reference_velocity(jnp.array([0.1, 0, 0]), jnp.asarray(Tb, jnp.float32), 0.05))
+    np.testing.assert_allclose(v_ref, [0.1, 0, 0] + 0.05 * Rb[:, 2], atol=1e-6)
+    np.testing.assert_allclose(costs.velocity_cost(jnp.array([[0.2], [0.0], [-0.1]]), jnp.zeros(3), 5.0), [1.5],
+                               rtol=1e-6)
+    # Eq. 5: hinge outside the box shrunk by 5 % of the half range: [-0.95, 0.95] for [-1, 1]
+    x = jnp.array([[0.9, 1.0, -1.2]])
+    np.testing.assert_allclose(costs.bound_cost(x, -jnp.ones(1), jnp.ones(1), 1000.0), [0.0, 50.0, 250.0], rtol=1e-4)
+    # Eq. 14-15 hinges
+    np.testing.assert_allclose(costs.env_collision_cost(jnp.array([[0.1], [0.02]]), jnp.array([[-0.01], [0.5]]),
+                                                        1.0, 2.0, 0.05, 10.0), [10 * (0.03 + 2 * 0.06)], rtol=1e-5)
+    np.testing.assert_allclose(costs.self_collision_cost(jnp.array([0.0, 0.02]), 0.01, 100.0), [1.0, 0.0], atol=1e-6)
