@@ -127,6 +127,7 @@ def test_velocity_matching_drives_the_tool(panda, ctrl):
     _, vel_off = track(panda, ctrl, off)
     assert np.sqrt(np.mean(vel_on ** 2)) < 0.01, np.sqrt(np.mean(vel_on ** 2))
     assert np.sqrt(np.mean(vel_off ** 2)) > 3 * np.sqrt(np.mean(vel_on ** 2))
+    assert ctrl[2]._cache_size() == 1  # other weights, same compiled program
 
 
 def test_goes_over_a_bin_wall(panda, ctrl):
