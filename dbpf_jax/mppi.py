@@ -41,11 +41,6 @@ class MPPIConfig:
         step_size: mean update step (STORM 0.98).
         sigma: standard deviation of the acceleration noise (rad/s^2); STORM: init_cov 0.005.
         knots: number of noise knots over the horizon (smooth, correlated noise).
-        relative_beta: if True the temperature is beta times the spread (max - min) of the K trajectory costs,
-            so the weights keep their shape as costs shrink near the goal (beyond STORM; off reproduces it).
-        noise_start: noise scale at the first step, rising linearly to 1 at mid-horizon: the executed action is
-            refined over the ticks it spends moving to the front of the horizon rather than resampled in full
-            every tick (less command jitter; 1 reproduces STORM).
     """
 
     num_samples: int = 500
@@ -58,8 +53,6 @@ class MPPIConfig:
     step_size: float = 0.98
     sigma: float = 0.0707  # sqrt of STORM's init_cov 0.005
     knots: int = 8
-    relative_beta: bool = False
-    noise_start: float = 1.0
 
     def __post_init__(self):
         if self.num_samples < 2:
@@ -78,8 +71,6 @@ class MPPIConfig:
             raise ValueError(f"MPPIConfig.step_size must be in (0, 1], got {self.step_size}")
         if self.sigma <= 0:
             raise ValueError(f"MPPIConfig.sigma must be > 0, got {self.sigma}")
-        if not 0 < self.noise_start <= 1:
-            raise ValueError(f"MPPIConfig.noise_start must be in (0, 1], got {self.noise_start}")
         if not 2 <= self.knots <= self.horizon:
             raise ValueError(f"MPPIConfig.knots must be in [2, horizon={self.horizon}], got {self.knots}")
 
@@ -91,11 +82,10 @@ def dt_schedule(cfg: MPPIConfig) -> np.ndarray:
 
 
 def knot_basis(cfg: MPPIConfig) -> np.ndarray:
-    """Noise basis (H, knots): linear interpolation from knot values to horizon steps, times the noise ramp."""
+    """Noise basis (H, knots): linear interpolation from knot values to horizon steps."""
     t = np.linspace(0.0, cfg.knots - 1, cfg.horizon)
     B = np.maximum(0.0, 1.0 - np.abs(t[:, None] - np.arange(cfg.knots)[None]))
-    ramp = cfg.noise_start + (1.0 - cfg.noise_start) * np.minimum(1.0, np.arange(cfg.horizon) / (cfg.horizon // 2))
-    return B * ramp[:, None]
+    return B
 
 
 @flax.struct.dataclass
@@ -150,11 +140,7 @@ def weights(costs: jax.Array, cfg: MPPIConfig) -> jax.Array:
     total = jnp.sum(costs * disc, axis=-1)  # (K,)
     total = jnp.where(jnp.isfinite(total), total, jnp.inf)
     lo = jnp.min(total)
-    temp = cfg.beta
-    if cfg.relative_beta:
-        spread = jnp.max(jnp.where(jnp.isfinite(total), total, lo)) - lo
-        temp = cfg.beta * jnp.maximum(spread, 1e-6)
-    return jax.nn.softmax(-(total - lo) / temp)
+    return jax.nn.softmax(-(total - lo) / cfg.beta)
 
 
 def iterate(state: MPPIState, q0: jax.Array, qd0: jax.Array, cost_fn: Callable, cfg: MPPIConfig,
