@@ -94,9 +94,11 @@ def exact_batch(panda):
     T = reachable_targets(panda, 4, seed=3)
     Rz = jnp.eye(4).at[:2, :2].set(jnp.array([[0.0, -1.0], [1.0, 0.0]]))
     held_out = tamn.sample_poses(jax.random.PRNGKey(20_261_213), 256)  # not a training key
-    poses = jnp.concatenate([far, T, T @ Rz, held_out])
+    cell = tamn.sample_poses(jax.random.PRNGKey(20_261_213), 256, tamn.CELL_WORKSPACE)
+    poses = jnp.concatenate([far, T, T @ Rz, held_out, cell])
     scores, ok = jax.jit(jax.vmap(lambda x: tam.tam_scores(panda, x)))(poses)
-    return {"far": (scores[:3], ok[:3]), "yaw": (scores[3:11], ok[3:11]), "held_out": (held_out, scores[11:])}
+    return {"far": (scores[:3], ok[:3]), "yaw": (scores[3:11], ok[3:11]), "held_out": (held_out, scores[11:267]),
+            "cell": (cell, scores[267:], ok[267:])}
 
 
 def test_ik_reports_unreachable_poses(exact_batch):
@@ -121,6 +123,15 @@ def test_shipped_tamn_matches_exact_tam_on_held_out_poses(exact_batch):
     assert mse < 0.004, mse
     # outside its workspace the network declares poses unreachable
     np.testing.assert_array_equal(np.asarray(scorer(T.at[:, 0, 3].add(2.0))), -1.0)
+
+
+def test_shipped_cell_tamn_decides_reachability(exact_batch):
+    """The CPU-sized network for the simulated cell (30,000 poses; MSE above the paper's goal, see
+    train/README.md) must at least tell reachable from unreachable poses, which is what selection gates on."""
+    T, exact, ok = exact_batch["cell"]
+    pred = np.asarray(jax.jit(tamn.make_tamn_scorer(tamn.load_tamn(name="tamn_cell")))(T))
+    assert np.mean((pred.mean(1) > -0.5) == np.asarray(ok)) > 0.95
+    assert float(np.mean((pred - np.asarray(exact)) ** 2)) < 0.1 * float(np.var(np.asarray(exact)))
 
 
 def test_train_tamn_small_runs_and_resumes(tmp_path):
