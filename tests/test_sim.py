@@ -126,7 +126,8 @@ def test_driving_into_the_bin_wall_is_a_collision(cpu_env, panda):
     assert bool(m.collision[0]) and np.isfinite(m.t_collision[0]) and not bool(m.success[0])
 
 
-def test_blow_up_is_masked_per_episode(cpu_env):
+def test_blow_up_is_masked_per_episode(cpu_env, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its NaN warning to MUJOCO_LOG.TXT in the working directory
     st = cpu_env.reset_batch(jax.random.split(jax.random.PRNGKey(4), 2))
     st.datas[1].qvel[:] = np.nan
     hold = sim.Command(q=jnp.tile(jnp.asarray(robot.Q_HOME), (2, 1)), qd=jnp.zeros((2, 7)), vacuum=jnp.zeros(2, bool))
