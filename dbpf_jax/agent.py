@@ -33,13 +33,16 @@ class DBPFConfig:
         lookahead: look-ahead of the Kalman prediction r (s): perception + planning latency.
         depth_every: control ticks between depth frames (50 Hz / 10 Hz = 5).
         eps_env: env-collision threshold (m); smaller than STORM's 0.05 m so the cup reaches into the bin.
+        The MPPI noise is sigma = 0.5 rad/s^2 instead of STORM's sqrt(0.005): with STORM's, the mean follows a
+        moving target too slowly (about 3.5 s to cross the cell, against 2 s); the selection keeps its choice
+        more strongly (w_consistency 0.05) so the target does not jump between equally good candidates.
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
     """
 
-    controller: ControllerConfig = ControllerConfig()
+    controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5))
     task: task.TaskConfig = task.TaskConfig()
-    select: sel.SelectConfig = sel.SelectConfig()
+    select: sel.SelectConfig = sel.SelectConfig(w_consistency=0.05)
     perception: perc.PerceptionConfig = perc.PerceptionConfig()
     kalman: predict.KalmanConfig = predict.KalmanConfig()
     intr: perc.Intrinsics = perc.d435_depth()
@@ -55,10 +58,11 @@ class DBPFConfig:
             raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
 
     @staticmethod
-    def fast(width: int = 64, height: int = 36, particles: int = 64, horizon: int = 16) -> "DBPFConfig":
+    def fast(width: int = 64, height: int = 36, particles: int = 128, horizon: int = 20) -> "DBPFConfig":
         """A small preset for CPU tests and demos: low camera resolution and few MPPI samples."""
         intr = perc.d435_depth(width, height)
-        return DBPFConfig(controller=ControllerConfig(mppi=MPPIConfig(num_samples=particles, horizon=horizon, knots=min(8, horizon))),
+        return DBPFConfig(controller=ControllerConfig(mppi=MPPIConfig(num_samples=particles, horizon=horizon, knots=min(8, horizon),
+                                                                    sigma=0.5)),
                           task=task.TaskConfig(n_min=task.scaled_n_min(width, height)),
                           perception=perc.PerceptionConfig(n_candidates=32), intr=intr)
 
