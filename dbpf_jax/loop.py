@@ -131,8 +131,11 @@ class Episodes:
 # ----------------------------------------------------------------------------------------- CPU back end
 
 
-def run_cpu(ep: Episodes, method: str, seeds, record: bool = False):
-    """Run len(seeds) episodes of one method on the C MuJoCo back end. Returns (results, trace)."""
+def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None):
+    """Run len(seeds) episodes of one method on the C MuJoCo back end. Returns (results, trace).
+
+    on_tick(k, env_state, command, depth) is called after every control tick (for videos).
+    """
     import mujoco
 
     cfg = ep.cfg.agent
@@ -192,6 +195,8 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False):
         state = ep.env.step_batch(state, sim.Command(q=cmd.q, qd=cmd.qd, vacuum=cmd.vacuum))
         obs = ep.env.observe_batch(state)
         met = state.tick.metrics
+        if on_tick is not None:
+            on_tick(k, state, cmd, np.asarray(depth_in))
         if record:
             trace.append(dict(t=t, mode=modes.copy(), q=np.asarray(obs["q"]).copy(),
                               T_target=np.asarray(cmd.T_target).copy(), depth=np.asarray(depth_in).copy()
