@@ -1,0 +1,190 @@
+"""The MJX back end of the closed loop: whole episodes jitted, vmapped over episodes, sharded over devices.
+
+The twin of `loop.run_cpu`: the same episode (same keys, same sensor rates, same controller step), with the
+physics, the wrist depth camera (`sensors.depth_image_mjx`) and the marker line of sight
+(`sensors.marker_line_of_sight`) inside one jitted program. Structure:
+
+  * `tick`: one 50 Hz control tick of ONE episode (marker frame at 30 Hz, depth frame every
+    `DBPFConfig.depth_every` ticks, `ep.step`, one env step). The tick index k is shared by the batch, so the
+    depth and marker flags are scalars and their `lax.cond`s stay real branches under vmap.
+  * `chunk`: `lax.scan` of the vmapped tick over `LoopConfig.chunk_ticks` ticks. A tick runs only while
+    k < n_ticks and some episode is not done (success or unstable), exactly where `run_cpu` would stop.
+  * `run_mjx`: the host loop over chunks, which stops as soon as every episode is done.
+
+The episode batch is padded to a multiple of the local device count and sharded over
+`Mesh(jax.devices(), ("ep",))` with `NamedSharding(mesh, P("ep"))`; the padding is dropped from the results.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from dbpf_jax import agent, sensors, sim, task
+from dbpf_jax.loop import Episodes
+from dbpf_jax.sweep import TrialResult
+
+DEPTH_KEY_OFFSET = 100000  # fold_in offset of the depth-noise keys (as run_cpu)
+
+
+def _camera_pose(cam_xpos: jax.Array, cam_xmat: jax.Array) -> jax.Array:
+    """(4, 4) optical frame of a MuJoCo camera from mjx data (`sensors.camera_pose_from_data` in jnp)."""
+    R = cam_xmat.reshape(3, 3) @ jnp.asarray(sensors.OPTICAL_TO_MUJOCO, cam_xmat.dtype)
+    return jnp.eye(4, dtype=cam_xmat.dtype).at[:3, :3].set(R).at[:3, 3].set(cam_xpos)
+
+
+def _kinematics(mx, d):
+    """Positions of geoms and cameras at the current qpos (mjx.step leaves them one substep behind)."""
+    from mujoco import mjx
+
+    return mjx.camlight(mx, mjx.kinematics(mx, d))
+
+
+def _tick_tables(ep: Episodes) -> tuple[np.ndarray, np.ndarray]:
+    """(n_ticks,) float32 episode time and (n_ticks,) bool marker-frame flags, computed as run_cpu does."""
+    t = jnp.asarray(np.arange(ep.n_ticks) * ep.dt)  # k * dt in float64, then float32 like jnp.asarray(k * dt)
+    due = sensors.marker_frame_due(t, jnp.asarray(ep.dt), sensors.MarkerConfig().rate_hz)  # eager, op by op
+    return np.asarray(t, np.float32), np.asarray(due, bool)
+
+
+def _make_fns(ep: Episodes, record: bool):
+    """The jitted (init, chunk) programs of one Episodes (built once, cached on it)."""
+    cfg = ep.cfg.agent
+    p = ep.env.params
+    intr = cfg.intr
+    n_ticks, chunk_ticks = ep.n_ticks, ep.cfg.chunk_ticks
+    bin_size = ep.sc.scenario.bin_size
+    bin_z = float(ep.info["bin_z"])
+    env_cam, wrist_cam = int(ep.env_cam), int(ep.wrist_cam)
+    bin_body, flange_body = int(ep.bin_body), int(ep.flange_body)
+    t_np, due_np = _tick_tables(ep)
+    t_table, due_table = jnp.asarray(t_np), jnp.asarray(due_np)
+    H, W = intr.height, intr.width
+
+    def init_one(key):
+        k_env, k_ctrl, k_sens = jax.random.split(key, 3)
+        es = sim.reset(p, k_env)
+        q = sim.observe(p, es)["q"]
+        return dict(env=es, agent=ep.init(jnp.asarray(q, jnp.float32), k_ctrl), marker_state=sensors.marker_init(),
+                    marker=jnp.zeros(3, jnp.float32), k_sens=k_sens, mode_max=jnp.asarray(0, jnp.int32))
+
+    def tick(k, c, abl):
+        """One control tick of one episode; k () int32 is the batch's shared tick index."""
+        es = c["env"]
+        obs = sim.observe(p, es)
+        t = t_table[k]
+
+        def marker_frame(_):
+            d = _kinematics(p.mx, es.data)
+            xy = obs["bin_pose"][:2]
+            T_world_bin = jnp.eye(4).at[:3, 3].set(jnp.array([xy[0], xy[1], bin_z]))
+            vis = sensors.marker_line_of_sight(p.mx, d, d.cam_xpos[env_cam], T_world_bin, bin_size, bin_body)
+            pose4 = jnp.array([xy[0], xy[1], bin_z, obs["bin_pose"][2]], jnp.float32)
+            ms, z, seen = sensors.marker_observe(c["marker_state"], pose4, vis, jax.random.fold_in(c["k_sens"], k))
+            return ms, z[jnp.array([0, 1, 3])].astype(jnp.float32), seen
+
+        def no_marker_frame(_):
+            return c["marker_state"], c["marker"], jnp.asarray(False)
+
+        ms, marker, has_marker = jax.lax.cond(due_table[k], marker_frame, no_marker_frame, None)
+        depth_tick = k % cfg.depth_every == 0
+
+        def depth_frame(_):
+            d = _kinematics(p.mx, es.data)
+            T_world_camera = _camera_pose(d.cam_xpos[wrist_cam], d.cam_xmat[wrist_cam])
+            clean = sensors.depth_image_mjx(p.mx, d, T_world_camera, intr, bodyexclude=flange_body)
+            return sensors.add_depth_noise(clean, jax.random.fold_in(c["k_sens"], DEPTH_KEY_OFFSET + k), intr)
+
+        # Off depth ticks the controller does not read the image (its perception branch is skipped).
+        depth = jax.lax.cond(depth_tick, depth_frame, lambda _: jnp.zeros((H, W), jnp.float32), None)  # (H, W)
+        o = agent.DBPFObs(t=t, q=jnp.asarray(obs["q"], jnp.float32), qd=jnp.asarray(obs["qd"], jnp.float32),
+                          force=jnp.asarray(obs["contact_force"], jnp.float32), attached=obs["attached"] >= 0,
+                          depth=depth, marker=marker, has_marker=has_marker)
+        astate, cmd = ep.step(c["agent"], o, abl, depth_tick)
+        es = sim.step(p, es, sim.Command(q=cmd.q, qd=cmd.qd, vacuum=cmd.vacuum))
+        new = dict(env=es, agent=astate, marker_state=ms, marker=marker, k_sens=c["k_sens"],
+                   mode_max=jnp.maximum(c["mode_max"], cmd.mode.astype(jnp.int32)))
+        return new, (cmd.mode, es.data.qpos[np.array(p.ids["arm_qpos"])], cmd.T_target, cmd.q)
+
+    v_tick = jax.vmap(tick, in_axes=(None, 0, None))
+
+    def all_done(c):
+        m = c["env"].tick.metrics
+        return jnp.all(m.success | m.unstable)
+
+    def chunk(carry, abl):
+        """`chunk_ticks` ticks of the batch; carry = (k, n_run, batched state)."""
+
+        ys_shape = jax.eval_shape(lambda c: v_tick(jnp.int32(0), c, abl)[1], carry[2])
+        no_ys = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), ys_shape)
+
+        def body(cr, _):
+            k, n_run, c = cr
+            active = (k < n_ticks) & ~all_done(c)  # () shared by the batch: a real branch
+            c, ys = jax.lax.cond(active, lambda c: v_tick(k, c, abl), lambda c: (c, no_ys), c)
+            return (k + 1, n_run + active.astype(jnp.int32), c), ((active, *ys) if record else None)
+
+        return jax.lax.scan(body, carry, None, length=chunk_ticks)
+
+    return jax.jit(jax.vmap(init_one)), jax.jit(chunk, donate_argnums=0)
+
+
+def _fns(ep: Episodes, record: bool):
+    cache = ep.__dict__.setdefault("_mjx_fns", {})
+    if record not in cache:
+        cache[record] = _make_fns(ep, record)
+    return cache[record]
+
+
+def initial_carry(ep: Episodes, seeds, record: bool = False):
+    """The first carry (k, n_run, batched state) of len(seeds) episodes, padded to a multiple of the local device
+    count and sharded over them, with the jitted chunk program: (carry, chunk, B_pad)."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds: allowed a non-empty list of integers; got []")
+    devices = jax.devices()
+    B_pad = math.ceil(len(seeds) / len(devices)) * len(devices)
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds + [seeds[-1]] * (B_pad - len(seeds))])  # (B_pad, 2)
+    sharding = NamedSharding(Mesh(np.array(devices), ("ep",)), P("ep"))
+    init, chunk = _fns(ep, record)
+    state = jax.device_put(init(jax.device_put(keys, sharding)), sharding)
+    return (jnp.int32(0), jnp.int32(0), state), chunk, B_pad
+
+
+def run_mjx(ep: Episodes, method: str, seeds, record: bool = False) -> tuple[list[TrialResult], list[dict]]:
+    """Run len(seeds) episodes of one method on the MJX back end, sharded over all local devices.
+
+    Args:
+        ep: a loop.Episodes built with backend "mjx".
+        method: a task.Ablation method name ("dbpf", "dbpf-no-vm", ...).
+        seeds: one integer seed per episode (the same seed gives the same episode as run_cpu).
+        record: also return a per-tick trace as run_cpu does: t, mode (B,), q (B, 7) after the step,
+            T_target (B, 4, 4), and the joint command q_cmd (B, 7).
+
+    Returns:
+        (results, trace): one TrialResult per seed, and the trace ([] unless record).
+    """
+    if ep.backend != "mjx":
+        raise ValueError(f"ep.backend: run_mjx needs 'mjx'; got {ep.backend!r}")
+    abl = task.Ablation.for_method(method)
+    B = len(seeds)
+    carry, chunk, _ = initial_carry(ep, seeds, record)
+    trace = []
+    while True:
+        k0 = int(carry[0])
+        carry, ys = chunk(carry, abl)
+        if record:
+            active, mode, q, T, q_cmd = (np.asarray(y) for y in ys)
+            for j in np.flatnonzero(active):
+                trace.append(dict(t=(k0 + int(j)) * ep.dt, mode=mode[j, :B], q=q[j, :B], T_target=T[j, :B],
+                                  q_cmd=q_cmd[j, :B]))
+        met = carry[2]["env"].tick.metrics
+        if bool(jnp.all(met.success | met.unstable)) or int(carry[0]) >= ep.n_ticks:
+            break
+    c = jax.tree_util.tree_map(lambda x: np.asarray(x)[:B], carry[2])
+    return ep.results(c["env"].tick.metrics, c["mode_max"], int(carry[1])), trace
