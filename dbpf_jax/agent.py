@@ -41,17 +41,20 @@ class DBPFConfig:
     """
 
     controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5))
-    task: task.TaskConfig = task.TaskConfig()
+    task: task.TaskConfig = task.TaskConfig(n_min=task.scaled_n_min(96, 54))  # Alg. 1's 1024 at 640 x 480
     select: sel.SelectConfig = sel.SelectConfig(w_consistency=0.05)
     perception: perc.PerceptionConfig = perc.PerceptionConfig()
     kalman: predict.KalmanConfig = predict.KalmanConfig()
-    intr: perc.Intrinsics = perc.d435_depth()
+    intr: perc.Intrinsics = perc.d435_depth(96, 54)
     lookahead: float = 0.1
     depth_every: int = 5
     eps_env: float = 0.02
     reanchor_q: float = 0.05
 
     def __post_init__(self):
+        if self.task.n_min > self.intr.width * self.intr.height:
+            raise ValueError(f"DBPFConfig.task.n_min ({self.task.n_min}) exceeds the camera's "
+                             f"{self.intr.width} x {self.intr.height} pixels; use task.scaled_n_min")
         if self.depth_every < 1:
             raise ValueError(f"DBPFConfig.depth_every must be >= 1 tick, got {self.depth_every}")
         if not 0.0 <= self.lookahead <= 2.0:
