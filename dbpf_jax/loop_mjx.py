@@ -141,13 +141,13 @@ def _fns(ep: Episodes, record: bool):
     return cache[record]
 
 
-def initial_carry(ep: Episodes, seeds, record: bool = False):
-    """The first carry (k, n_run, batched state) of len(seeds) episodes, padded to a multiple of the local device
-    count and sharded over them, with the jitted chunk program: (carry, chunk, B_pad)."""
+def initial_carry(ep: Episodes, seeds, record: bool = False, devices=None):
+    """The first carry (k, n_run, batched state) of len(seeds) episodes, padded to a multiple of the device count
+    and sharded over the devices (default: all local ones), with the jitted chunk program: (carry, chunk, B_pad)."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds: allowed a non-empty list of integers; got []")
-    devices = jax.devices()
+    devices = list(jax.devices() if devices is None else devices)
     B_pad = math.ceil(len(seeds) / len(devices)) * len(devices)
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds + [seeds[-1]] * (B_pad - len(seeds))])  # (B_pad, 2)
     sharding = NamedSharding(Mesh(np.array(devices), ("ep",)), P("ep"))
@@ -156,7 +156,8 @@ def initial_carry(ep: Episodes, seeds, record: bool = False):
     return (jnp.int32(0), jnp.int32(0), state), chunk, B_pad
 
 
-def run_mjx(ep: Episodes, method: str, seeds, record: bool = False) -> tuple[list[TrialResult], list[dict]]:
+def run_mjx(ep: Episodes, method: str, seeds, record: bool = False,
+            devices=None) -> tuple[list[TrialResult], list[dict]]:
     """Run len(seeds) episodes of one method on the MJX back end, sharded over all local devices.
 
     Args:
@@ -165,6 +166,7 @@ def run_mjx(ep: Episodes, method: str, seeds, record: bool = False) -> tuple[lis
         seeds: one integer seed per episode (the same seed gives the same episode as run_cpu).
         record: also return a per-tick trace as run_cpu does: t, mode (B,), q (B, 7) after the step,
             T_target (B, 4, 4), and the joint command q_cmd (B, 7).
+        devices: the devices the batch is sharded over (default: all local devices).
 
     Returns:
         (results, trace): one TrialResult per seed, and the trace ([] unless record).
@@ -173,7 +175,7 @@ def run_mjx(ep: Episodes, method: str, seeds, record: bool = False) -> tuple[lis
         raise ValueError(f"ep.backend: run_mjx needs 'mjx'; got {ep.backend!r}")
     abl = task.Ablation.for_method(method)
     B = len(seeds)
-    carry, chunk, _ = initial_carry(ep, seeds, record)
+    carry, chunk, _ = initial_carry(ep, seeds, record, devices)
     trace = []
     while True:
         k0 = int(carry[0])
