@@ -15,6 +15,11 @@ import pytest
 
 from dbpf_jax import loop, task
 from dbpf_jax.experiments import Cell
+
+# MJX on a 2-core CPU compiles the closed loop in ~11 min and runs ~60 s a tick: far over the suite's budget.
+# Run with DBPF_SLOW_TESTS=1 (or on a GPU machine).
+pytestmark = pytest.mark.skipif(os.environ.get("DBPF_SLOW_TESTS") != "1",
+                                reason="MJX closed loop on a CPU: ~30 min; set DBPF_SLOW_TESTS=1")
 from dbpf_jax.sweep import TrialResult
 
 CELL = Cell("middle", 1, "cluttered", "constant", 0.08)
