@@ -9,20 +9,6 @@ import pytest
 from dbpf_jax import robot
 
 
-@pytest.fixture(scope="module")
-def pin_model(panda):
-    d = robot.description_dir()
-    full = pin.buildModelFromUrdf(str(d / "urdf" / "panda.urdf"))
-    lock = [full.getJointId(n) for n in ("panda_finger_joint1", "panda_finger_joint2")]
-    model = pin.buildReducedModel(full, lock, pin.neutral(full))
-    flange = model.getFrameId("panda_link8")
-    T = np.asarray(panda.T_flange_tool, dtype=np.float64)
-    tool = model.addFrame(pin.Frame("tool", model.frames[flange].parentJoint, flange,
-                                    model.frames[flange].placement * pin.SE3(T[:3, :3], T[:3, 3]),
-                                    pin.FrameType.OP_FRAME))
-    return model, model.createData(), tool
-
-
 def random_q(panda, n, seed):
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(panda.q_min), np.asarray(panda.q_max)
