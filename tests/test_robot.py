@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pinocchio as pin
-import pytest
 
 from dbpf_jax import robot
 
