@@ -11,24 +11,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 
 def timed(f, *args, repeats: int):
-    import jax
+    """(compile_s, median run s) of f(*args) (benchmarks/_timing.py)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _timing import timed as _timed
 
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(*args))
-    compile_s = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        runs.append(time.perf_counter() - t0)
-    return compile_s, statistics.median(runs)
+    return _timed(f, *args, reps=repeats)[:2]
 
 
 def main(argv=None) -> int:
