@@ -91,6 +91,7 @@ class Episodes:
                                    self.info["static_centres"][keep], self.info["static_half"][keep],
                                    self.info["static_rot"][keep], a)
         self.init, self.step = agent.make_dbpf(a, params, _tamn_scorer(tuple(np.asarray(Tb, float).ravel())))
+        self.params, self._baselines = params, {}
         self.ids = self.sc.ids
         self.n_ticks = int(round(cfg.max_time / a.controller.dt_ctrl))
         self.dt = a.controller.dt_ctrl
@@ -99,6 +100,20 @@ class Episodes:
         self.wrist_cam = m.camera("wrist").id
         self.bin_body = int(self.ids["bin_body"])
         self.flange_body = m.body("flange").id  # carries the camera housing the rays start in
+
+    def controller(self, method: str):
+        """(init, step, ablation) of a method: DBPF and its ablations, or a baseline (built once here)."""
+        from dbpf_jax import baselines
+
+        if method not in baselines.BASELINES:
+            return self.init, self.step, task.Ablation.for_method(method)
+        if method not in self._baselines:
+            planner = baselines.make_planner(method, baselines.BaselineConfig(), self.panda, self.params.ctrl.static,
+                                             self.dt)
+            Tb = tuple(np.asarray(self.info["T_world_base"], float).ravel())
+            init, step = baselines.make_baseline(method, self.cfg.agent, self.params, _tamn_scorer(Tb), planner)
+            self._baselines[method] = (init, step, baselines.ablation(method), planner)
+        return self._baselines[method][:3]
 
     # ------------------------------------------------------------------------------------------- results
     def results(self, metrics, modes_max, n_ticks_run) -> list[TrialResult]:
@@ -139,15 +154,15 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
     import mujoco
 
     cfg = ep.cfg.agent
-    abl = task.Ablation.for_method(method)
+    c_init, c_step, abl = ep.controller(method)  # DBPF, an ablation, or a baseline
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
     k_env, k_ctrl, k_sens = (jnp.stack(k) for k in zip(*[jax.random.split(k, 3) for k in keys]))
     state = ep.env.reset_batch(k_env)
     obs = ep.env.observe_batch(state)
     B = len(seeds)
-    astate = jax.jit(jax.vmap(ep.init))(jnp.asarray(obs["q"], jnp.float32), k_ctrl)
+    astate = jax.jit(jax.vmap(c_init))(jnp.asarray(obs["q"], jnp.float32), k_ctrl)
     mstate = jax.vmap(lambda _: sensors.marker_init())(jnp.arange(B))
-    step = jax.jit(jax.vmap(ep.step, in_axes=(0, 0, None, None)))
+    step = jax.jit(jax.vmap(c_step, in_axes=(0, 0, None, None)))
     m_obs = jax.jit(jax.vmap(sensors.marker_observe))
     noise = jax.jit(jax.vmap(lambda d, k: sensors.add_depth_noise(d, k, cfg.intr)))
     H, W = cfg.intr.height, cfg.intr.width
