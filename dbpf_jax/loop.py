@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dbpf_jax import agent, robot, scene, sensors, sim, task
+from dbpf_jax import agent, collision, robot, scene, sensors, sim, task
 from dbpf_jax.experiments import Cell, SweepConfig
 from dbpf_jax.sweep import TrialResult
 
@@ -108,8 +108,9 @@ class Episodes:
         if method not in baselines.BASELINES:
             return self.init, self.step, task.Ablation.for_method(method)
         if method not in self._baselines:
-            planner = baselines.make_planner(method, baselines.BaselineConfig(), self.panda, self.params.ctrl.static,
-                                             self.dt)
+            static = collision.make_cuboids(self.info["static_centres"], self.info["static_half"],
+                                            self.info["static_rot"])  # pedestal included
+            planner = baselines.make_planner(method, baselines.BaselineConfig(), self.panda, static, self.dt)
             Tb = tuple(np.asarray(self.info["T_world_base"], float).ravel())
             init, step = baselines.make_baseline(method, self.cfg.agent, self.params, _tamn_scorer(Tb), planner)
             self._baselines[method] = (init, step, baselines.ablation(method), planner)

@@ -36,7 +36,8 @@ class StaticChecker:
 
     Args:
         panda: robot model (base pose included).
-        static: the static scene's cuboids in the world frame (collision.Cuboids).
+        static: the static scene's cuboids in the world frame (collision.Cuboids), pedestal included: link0's
+            spheres, which sit on it, are left out.
         margin: minimum sphere-to-static-box distance (m).
         self_margin: minimum sphere-pair distance of the self-collision pairs (m).
     """
@@ -46,9 +47,11 @@ class StaticChecker:
         self.panda, self.margin, self.self_margin = panda, margin, self_margin
         self.q_lo, self.q_hi = np.asarray(panda.q_min, float), np.asarray(panda.q_max, float)
 
+        moving = np.asarray(panda.sphere_link) != 0  # link0 sits on the pedestal and never moves
+
         def one(q):
             x = robot.sphere_positions(panda, q)  # (S, 3)
-            d_static = jnp.min(collision.sphere_distances(static, x, panda.sphere_radius))
+            d_static = jnp.min(collision.sphere_distances(static, x[moving], panda.sphere_radius[moving]))
             return d_static, collision.self_distance(panda, x)
 
         self._fn = jax.jit(jax.vmap(one))
