@@ -105,3 +105,20 @@ def test_checker_is_conservative_against_mujoco(episodes, mj_static):
     hit = d_mj < 0
     assert hit.sum() > 10  # the sample does reach the static scene
     assert not np.any(hit & (d_static > ch.margin)), Q[hit & (d_static > ch.margin)]
+
+
+def test_table2_has_every_row():
+    """Table II's built-in config runs the three baselines and DBPF; the report prints a row for each."""
+    from dbpf_jax.experiments import load_config
+    from dbpf_jax.results import table_markdown
+
+    cfg = load_config("table2")
+    assert cfg.methods == ("spa", "pbvs", "lsppa", "dbpf") and len(cfg.cells) == 9
+    rows = [dict(cell=c.key, method=m, trial=0, objects=c.objects, motion=c.motion, bin=c.bin,
+                 success=int(m == "dbpf"), total_time=5.0 if m == "dbpf" else None, collision=int(m == "spa"))
+            for c in cfg.cells for m in cfg.methods]
+    md = table_markdown(rows)
+    for scene_name in ("Dynamic-to-static", "Fully dynamic", "Disturbed static"):
+        for label in ("SPA", "PBVS", "LSPPA", "Ours-Full"):
+            assert f"| {scene_name} | {label} |" in md
+    assert "| Fully dynamic | SPA | 0% | - | 100% |" in md
