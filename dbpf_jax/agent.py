@@ -42,7 +42,7 @@ class DBPFConfig:
 
     controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5))
     task: task.TaskConfig = task.TaskConfig(n_min=task.scaled_n_min(96, 54))  # Alg. 1's 1024 at 640 x 480
-    select: sel.SelectConfig = sel.SelectConfig(w_consistency=0.05)
+    select: sel.SelectConfig = sel.SelectConfig(w_consistency=0.15)
     perception: perc.PerceptionConfig = perc.PerceptionConfig()
     kalman: predict.KalmanConfig = predict.KalmanConfig()
     intr: perc.Intrinsics = perc.d435_depth(96, 54)

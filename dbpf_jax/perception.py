@@ -103,6 +103,12 @@ class PerceptionConfig:
         segment_jump: neighbouring pixels farther apart than max(this, 2.5 px footprints) split segments (m).
         segment_iters: label-propagation rounds (each with pointer jumping) of the segmentation.
         disc_rings: inner rings sampled for the seal's collision test.
+        corridor_length, corridor_radius: the approach corridor, a cylinder of this radius along the outward
+            normal from the contact point, as long as the cup and the flange with its camera (m); a candidate
+            whose corridor meets a bin wall below the rim is dropped (the wrist could not reach it).
+        max_tilt_deg: largest angle between a candidate's outward normal and the bin's up axis; steeper faces
+            put the wrist and its camera onto neighbouring objects before the cup touches (measured: the cup
+            stopped 4-5 cm short of 45-degree faces in the closed loop).
     """
 
     n_candidates: int = 64
@@ -115,10 +121,15 @@ class PerceptionConfig:
     segment_jump: float = 0.01
     segment_iters: int = 12
     disc_rings: int = 3
+    corridor_length: float = 0.15
+    corridor_radius: float = 0.035
+    max_tilt_deg: float = 35.0
 
     def __post_init__(self):
         if not 1 <= self.n_candidates <= 4096:
             raise ValueError(f"PerceptionConfig.n_candidates must be in [1, 4096], got {self.n_candidates}")
+        if not 0.0 < self.max_tilt_deg <= 90.0:
+            raise ValueError(f"PerceptionConfig.max_tilt_deg must be in (0, 90], got {self.max_tilt_deg}")
         if self.normal_window < 1:
             raise ValueError(f"PerceptionConfig.normal_window must be >= 1 px, got {self.normal_window}")
 
@@ -428,6 +439,20 @@ def score_candidates(depth: jax.Array, intr: Intrinsics, T_world_camera: jax.Arr
     return jax.vmap(one)(position, normal, centroid)
 
 
+def approach_clear(position: jax.Array, normal: jax.Array, T_world_bin: jax.Array, lo: jax.Array, hi: jax.Array,
+                   length: float, radius: float, n_samples: int = 8) -> jax.Array:
+    """(N,) bool: the approach corridor of each candidate stays clear of the bin walls.
+
+    Points p + l n (l in [0, length]) in the bin frame must be above the rim (z >= hi_z) or at least `radius`
+    inside the walls in x and y.
+    """
+    R, t = T_world_bin[:3, :3], T_world_bin[:3, 3]
+    lam = jnp.linspace(0.0, length, n_samples)
+    q = ((position - t) @ R)[:, None, :] + lam[None, :, None] * (normal @ R)[:, None, :]  # (N, S, 3)
+    inside = jnp.all((q[..., :2] >= lo[:2] + radius) & (q[..., :2] <= hi[:2] - radius), axis=-1)
+    return jnp.all(inside | (q[..., 2] >= hi[2]), axis=-1)
+
+
 # --------------------------------------------------------------------------------------------- frame
 
 
@@ -464,7 +489,9 @@ def perceive(depth: jax.Array, T_world_camera: jax.Array, T_world_bin: jax.Array
     c_cent = centroid.reshape(-1, 3)[pick]
     seal, wrench = score_candidates(depth, intr, T_world_camera, c_pos, c_n, c_cent, cfg)
     score = seal * wrench
-    c_ok &= jnp.isfinite(score)
+    c_ok &= jnp.isfinite(score) & approach_clear(c_pos, c_n, T_world_bin, bin_lo, bin_hi, cfg.corridor_length,
+                                                  cfg.corridor_radius)
+    c_ok &= c_n @ T_world_bin[:3, 2] >= jnp.cos(jnp.deg2rad(cfg.max_tilt_deg))
     score = jnp.where(c_ok, score, 0.0)
     keep = suction_nms(c_pos, score, c_ok, cfg.suction.nms_radius)
     order = jnp.argsort(-jnp.where(keep, score, -1.0))

@@ -45,6 +45,8 @@ class TaskConfig:
         f_contact: axial contact force that switches the vacuum on (N).
         lift: lift height above the contact point (m).
         approach_timeout, seal_timeout: seconds before a failed approach / seal returns to Observe.
+        max_surpass: consecutive Surpass decisions after which the tracked target is given up, so the next
+            good view is accepted without Alg. 1's shift test (the tracked object may have left the view for good).
         region_x: the picking region along world x (m); the bin centre must be inside to leave Wait.
     """
 
@@ -62,6 +64,7 @@ class TaskConfig:
     lift: float = 0.25
     approach_timeout: float = 4.0
     seal_timeout: float = 1.0
+    max_surpass: int = 10
     region_x: tuple[float, float] = (-0.35, 0.35)
 
     def __post_init__(self):
@@ -69,6 +72,8 @@ class TaskConfig:
                   "approach_timeout", "seal_timeout"):
             if getattr(self, f) <= 0:
                 raise ValueError(f"TaskConfig.{f} must be > 0, got {getattr(self, f)}")
+        if self.max_surpass < 1:
+            raise ValueError(f"TaskConfig.max_surpass must be >= 1, got {self.max_surpass}")
         if self.n_min < 1:
             raise ValueError(f"TaskConfig.n_min must be >= 1, got {self.n_min}")
         if not 0.0 <= self.m_min <= 1.0:
@@ -106,19 +111,20 @@ class TaskState:
     t_mode: jax.Array  # () seconds in the current mode
     s_bin: jax.Array  # (4, 4) target suction pose in the estimated bin frame
     has_target: jax.Array  # () bool
-    s_prev: jax.Array  # (4, 4) previous target s_{t-1} in the world frame
-    has_prev: jax.Array  # () bool
+    s_prev: jax.Array  # (4, 4) tracked target s_{t-1} in the world frame, at the estimated bin pose now
+    has_prev: jax.Array  # () bool: s_{t-1} was accepted by Alg. 1 (Track), so the shift test applies
     T_open_loop: jax.Array  # (4, 4) frozen approach target (no-VM ablation)
     n_track: jax.Array  # () int32 decisions for Track
     n_surpass: jax.Array  # () int32 decisions for Surpass
     n_retry: jax.Array  # () int32 returns to Observe
+    surpass_run: jax.Array  # () int32 consecutive Surpass decisions
 
 
 def init_task() -> TaskState:
     z = jnp.asarray(0, jnp.int32)
     return TaskState(mode=jnp.asarray(int(Mode.WAIT), jnp.int32), t_mode=jnp.asarray(0.0), s_bin=jnp.eye(4),
                      has_target=jnp.asarray(False), s_prev=jnp.eye(4), has_prev=jnp.asarray(False),
-                     T_open_loop=jnp.eye(4), n_track=z, n_surpass=z, n_retry=z)
+                     T_open_loop=jnp.eye(4), n_track=z, n_surpass=z, n_retry=z, surpass_run=z)
 
 
 @flax.struct.dataclass
@@ -170,7 +176,8 @@ def resight(cfg: TaskConfig, p: Perception, s_prev: jax.Array, has_prev: jax.Arr
     """Alg. 1: Track if the view is good, else Surpass.
 
     Good view: enough points (N_pcl > N_min), no jump of the chosen pose (||r(s_opt) - r(s_{t-1})|| <
-    ||r|| + eps_shift; skipped for the first choice) and M (TAM part) > M_min.
+    ||r|| + eps_shift; skipped for the first choice) and M (TAM part) > M_min. s_prev is the tracked target
+    carried with the estimated bin to now, so a Surpass target does not compound frame after frame.
 
     Returns:
         (track (), s_tar (4, 4)): s_tar = s_opt + r when tracking, (s_{t-1} + sigma r) + r when surpassing.
@@ -207,11 +214,13 @@ def task_step(cfg: TaskConfig, abl: Ablation, st: TaskState, u: TaskInputs) -> t
 
     # --- new depth frame: pose decision (Observe, Track, Surpass)
     deciding = p.fresh & p.found & ((mode == Mode.OBSERVE) | (mode == Mode.TRACK) | (mode == Mode.SURPASS))
-    track, s_dec = resight(cfg, p, st.s_prev, st.has_prev, u.r)
+    track, _ = resight(cfg, p, s_now, st.has_prev, u.r)
     track = jnp.where(abl.rs > 0.5, track, p.found)  # no-RS: always Track
-    s_dec = jnp.where(abl.rs > 0.5, s_dec, _shift(p.s_opt, u.r))
     new_mode_dec = jnp.where(track, int(Mode.TRACK), int(Mode.SURPASS))
-    s_bin_dec = T_bin_inv @ _shift(s_dec, -u.r)  # store without the look-ahead shift
+    # Track: s_opt becomes the tracked target. Surpass: the tracked target stays (the Surpass target is derived
+    # from it below); with none yet, s_opt is held provisionally, without the shift test on the next frame.
+    accept = deciding & (track | ~st.has_prev)
+    s_bin_dec = T_bin_inv @ p.s_opt  # stored in the bin frame, without the look-ahead shift
 
     # --- transitions that do not need a depth frame
     err_pos = jnp.linalg.norm(u.T_tool[:3, 3] - standoff_T[:3, 3])
@@ -232,9 +241,12 @@ def task_step(cfg: TaskConfig, abl: Ablation, st: TaskState, u: TaskInputs) -> t
     new_mode = jnp.where(lifted, int(Mode.DONE), new_mode)
     new_mode = new_mode.astype(jnp.int32)
 
-    s_bin = jnp.where(deciding, s_bin_dec, st.s_bin)
-    s_prev = jnp.where(deciding, s_dec, st.s_prev)
-    has_prev = st.has_prev | deciding
+    s_bin = jnp.where(accept, s_bin_dec, st.s_bin)
+    surpassed = deciding & ~track
+    surpass_run = jnp.where(deciding, jnp.where(track, 0, st.surpass_run + 1), st.surpass_run)
+    give_up = surpass_run >= cfg.max_surpass
+    surpass_run = jnp.where(give_up, 0, surpass_run).astype(jnp.int32)
+    has_prev = (st.has_prev | (deciding & track)) & ~(surpassed & give_up)
     has_target = st.has_target | deciding
     retry = approach_failed | seal_failed
     has_prev = has_prev & ~retry
@@ -244,18 +256,21 @@ def task_step(cfg: TaskConfig, abl: Ablation, st: TaskState, u: TaskInputs) -> t
     T_ol = _shift(s_tar, t_app * u.v_bin + cfg.press * n_z)
     T_open_loop = jnp.where(start_approach, T_ol, st.T_open_loop)
 
+    s_now2 = u.T_bin @ s_bin
     st2 = TaskState(mode=new_mode, t_mode=jnp.where(new_mode == mode, st.t_mode + u.dt, 0.0), s_bin=s_bin,
-                    has_target=has_target, s_prev=s_prev, has_prev=has_prev, T_open_loop=T_open_loop,
-                    n_track=st.n_track + (deciding & track), n_surpass=st.n_surpass + (deciding & ~track),
-                    n_retry=st.n_retry + retry)
+                    has_target=has_target, s_prev=s_now2, has_prev=has_prev, T_open_loop=T_open_loop,
+                    n_track=st.n_track + (deciding & track), n_surpass=st.n_surpass + surpassed,
+                    n_retry=st.n_retry + retry, surpass_run=surpass_run)
 
     # --- what the optimiser gets in the new mode
-    s_now2 = u.T_bin @ s_bin
     s_tar2 = _shift(s_now2, u.r)
     n_z2 = s_tar2[:3, 2]
     hover = _shift(s_tar2, -cfg.standoff * n_z2)
     observe = _observe_pose(cfg, u.T_bin, u.T_tool[:3, 0])
-    surpass = s_tar2.at[2, 3].set(u.T_bin[2, 3] + cfg.observe_height)  # ahead and high: regain the view
+    # Alg. 1's Surpass: s_tar = (s_{t-1} + sigma r) + r at the hover distance, so the wrist camera, which sits
+    # behind the cup, passes over the target and sees it from a new perspective; s_{t-1} rides with the bin,
+    # so the target leads it by (sigma + 1) r and does not run away frame after frame
+    surpass = _shift(hover, cfg.sigma_scale * u.r)
     press = _shift(s_tar2, cfg.press * n_z2)
     press = jnp.where(abl.vm > 0.5, press, st2.T_open_loop)
     lift = _shift(s_now2, jnp.array([0.0, 0.0, cfg.lift]) + u.r)

@@ -232,3 +232,26 @@ def test_pca_normals_match_eigh_and_a_tilted_plane():
                                               jnp.asarray(o, jnp.float32))
     assert bool(ok[1:-1, 1:-1].all())
     assert np.abs(np.asarray(normals)[1:-1, 1:-1] @ n_true - 1).max() < 1e-4
+
+
+def test_approach_corridor_against_the_bin_walls():
+    """Closed-form cases of the corridor test in a 0.41 x 0.30 x 0.15 bin placed at (0.2, -0.5), yawed 90 deg."""
+    lo, hi = perception.bin_box("middle")
+    T = perception.planar_pose_matrix(jnp.asarray(0.2), jnp.asarray(-0.5), jnp.asarray(0.05), jnp.asarray(np.pi / 2))
+    up = jnp.array([0.0, 0.0, 1.0])
+    t45 = jnp.array([0.0, -0.7071, 0.7071])  # tilted toward the bin's -x wall (world -y after the yaw)
+
+    def world(p_bin):
+        return (T @ jnp.append(jnp.asarray(p_bin, jnp.float32), 1.0))[:3]
+
+    cases = [  # (bin-frame point, world normal, expected)
+        ([0.0, 0.0, 0.03], up, True),  # centre, straight up
+        ([float(hi[0]) - 0.02, 0.0, 0.03], up, False),  # 2 cm from the +x wall, below the rim
+        ([float(hi[0]) - 0.05, 0.0, 0.03], up, True),  # 5 cm from it: the 3.5 cm corridor fits
+        ([float(lo[0]) + 0.06, 0.0, 0.03], t45, False),  # leaning into the -x wall: the corridor meets it
+        ([float(lo[0]) + 0.06, 0.0, float(hi[2]) + 0.01], t45, True),  # above the rim
+    ]
+    pos = jnp.stack([world(p) for p, _, _ in cases])
+    nrm = jnp.stack([n for _, n, _ in cases])
+    got = perception.approach_clear(pos, nrm, T, lo, hi, 0.15, 0.035)
+    assert [bool(g) for g in got] == [c[2] for c in cases]

@@ -75,3 +75,34 @@ def test_no_resight_always_tracks_and_waits_outside_region():
     st_rs, _ = task_step(CFG, Ablation.for_method("dbpf"), st, _inputs(0.02, far, p=perc(n=10)))
     st_nors, _ = task_step(CFG, Ablation.for_method("dbpf-no-rs"), st, _inputs(0.02, far, p=perc(n=10)))
     assert int(st_rs.mode) == Mode.SURPASS and int(st_nors.mode) == Mode.TRACK
+
+
+def test_surpass_leads_the_tracked_target_without_running_away():
+    """Poor frames keep the tracked target (riding with the bin) and lead it by (sigma + 1) r at the hover
+    distance; after max_surpass of them in a row the target is given up and a far s_opt is accepted."""
+    cfg = TaskConfig(n_min=100, max_surpass=4)
+    abl = Ablation.for_method("dbpf")
+    r = jnp.array([0.01, 0.0, 0.0])
+    far = jnp.eye(4).at[:3, 3].set(jnp.array([0.3, 0.3, 0.6]))
+
+    def inputs(bin_x, p):
+        T_bin = jnp.eye(4).at[0, 3].set(bin_x)
+        return TaskInputs(t=jnp.asarray(0.0), dt=jnp.asarray(0.02), T_tool=far, force=jnp.asarray(0.0),
+                          attached=jnp.asarray(False), bin_seen=jnp.asarray(True), T_bin=T_bin, r=r,
+                          v_bin=jnp.array([0.1, 0.0, 0.0]), perception=p)
+
+    st, _ = task_step(cfg, abl, init_task(), inputs(0.0, perc(fresh=False)))
+    st, _ = task_step(cfg, abl, st, inputs(0.0, perc()))  # Track S_OPT at bin x = 0
+    assert int(st.mode) == Mode.TRACK
+    for j in range(1, 4):  # three occluded frames while the bin moves on by 1 cm a frame
+        bx = 0.01 * j
+        st, out = task_step(cfg, abl, st, inputs(bx, perc(n=10)))
+        assert int(st.mode) == Mode.SURPASS and bool(st.has_prev)
+        want = S_OPT[:3, 3] + jnp.array([bx, 0, 0]) + 2.3 * r - 0.10 * S_OPT[:3, 2]
+        np.testing.assert_allclose(out.T_target[:3, 3], want, atol=1e-6)  # no compounding
+    st, _ = task_step(cfg, abl, st, inputs(0.04, perc(n=10)))  # the 4th in a row: give the target up
+    assert not bool(st.has_prev)
+    moved = S_OPT.at[:3, 3].add(jnp.array([0.0, 0.2, 0.0]))  # 20 cm away: would fail the shift test
+    st, out = task_step(cfg, abl, st, inputs(0.05, perc(s=moved)))
+    assert int(st.mode) == Mode.TRACK
+    np.testing.assert_allclose(out.T_target[:3, 3], moved[:3, 3] + r - 0.10 * moved[:3, 2], atol=1e-6)
