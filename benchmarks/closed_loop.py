@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dbpf_jax import loop, loop_mjx, task  # noqa: E402
+from dbpf_jax import loop, loop_mjx  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
@@ -50,20 +50,19 @@ def _device_peak_mb():
 
 
 def bench(ep: loop.Episodes, batches, chunks: int) -> list[dict]:
-    abl = task.Ablation.for_method("dbpf")
     rows = []
     for B in batches:
-        carry, chunk, B_pad = loop_mjx.initial_carry(ep, list(range(B)))
+        carry, chunk, B_pad, (abl, dyn) = loop_mjx.initial_carry(ep, list(range(B)))
         jax.block_until_ready(carry)
         t0 = time.perf_counter()
-        compiled = chunk.lower(carry, abl).compile()
+        compiled = chunk.lower(carry, abl, dyn).compile()
         t_compile = time.perf_counter() - t0
-        carry, _ = compiled(carry, abl)  # warm-up chunk
+        carry, _ = compiled(carry, abl, dyn)  # warm-up chunk
         jax.block_until_ready(carry)
         n0 = int(carry[1])
         t0 = time.perf_counter()
         for _ in range(chunks):
-            carry, _ = compiled(carry, abl)
+            carry, _ = compiled(carry, abl, dyn)
         jax.block_until_ready(carry)
         t_run = time.perf_counter() - t0
         ticks = int(carry[1]) - n0  # ticks that ran (all episodes done stops the loop early)

@@ -35,7 +35,7 @@ class DBPFConfig:
         eps_env: env-collision threshold (m); smaller than STORM's 0.05 m so the cup reaches into the bin.
         The MPPI noise is sigma = 0.5 rad/s^2 instead of STORM's sqrt(0.005): with STORM's, the mean follows a
         moving target too slowly (about 3.5 s to cross the cell, against 2 s); the selection keeps its choice
-        more strongly (w_consistency 0.05) so the target does not jump between equally good candidates.
+        more strongly (w_consistency 0.15) so the target does not jump between equally good candidates.
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
     """

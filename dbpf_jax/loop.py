@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 
 import jax
@@ -48,6 +49,18 @@ class LoopConfig:
 def scenario_of(cell: Cell, n_layouts: int, seed: int = 0) -> scene.Scenario:
     return scene.Scenario(bin=cell.bin, n_objects=cell.objects, arrangement=cell.arrangement, motion=cell.motion,
                           speed=cell.speed, seed=seed, n_layouts=n_layouts)
+
+
+def model_key(cell: Cell) -> str:
+    """Cells with equal keys share one built scene, environment and compiled program: they differ only in the
+    bin's motion profile and speed, which are arrays of the environment params (`Episodes.use_cell`)."""
+    return json.dumps([cell.bin, cell.objects, cell.arrangement])
+
+
+def motion_arrays(cell: Cell) -> tuple[jax.Array, jax.Array]:
+    """The motion code () int32 and speed (2,) (min, max) of a cell, as sim.Params holds them."""
+    lo, hi = cell.speed if isinstance(cell.speed, tuple) else (cell.speed, cell.speed)
+    return jnp.int32(sim.MOTION_CODE[cell.motion]), jnp.asarray([lo, hi], jnp.float32)
 
 
 @functools.lru_cache(maxsize=16)
@@ -116,6 +129,15 @@ class Episodes:
             self._baselines[method] = (init, step, baselines.ablation(method), planner)
         return self._baselines[method][:3]
 
+    def use_cell(self, cell: Cell) -> None:
+        """Run the next episodes in `cell`, which must share this one's scene (`model_key`): only the motion
+        profile and speed change, so nothing is rebuilt or recompiled."""
+        if model_key(cell) != model_key(self.cell):
+            raise ValueError(f"cell: allowed a cell with the scene {model_key(self.cell)}; got {model_key(cell)}")
+        motion, speed = motion_arrays(cell)
+        self.env.params = self.env.params.replace(motion=motion, speed=speed)
+        self.cell = cell
+
     # ------------------------------------------------------------------------------------------- results
     def results(self, metrics, modes_max, n_ticks_run) -> list[TrialResult]:
         m = jax.tree_util.tree_map(np.asarray, metrics)
@@ -125,8 +147,8 @@ class Episodes:
             tt = float(m.t_lift[i] - m.t_enter[i]) if succ and np.isfinite(m.t_enter[i]) else None
             if succ:
                 why = ""
-            elif m.unstable[i]:
-                why = "unstable"
+            elif m.unstable[i]:  # with the furthest mode reached, to tell where the physics blew up
+                why = f"unstable_{task.Mode(int(modes_max[i])).name.lower()}"
             elif m.collision[i]:
                 why = "collision"
             elif not np.isfinite(m.t_enter[i]):
@@ -216,7 +238,9 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
         if record:
             trace.append(dict(t=t, mode=modes.copy(), q=np.asarray(obs["q"]).copy(),
                               T_target=np.asarray(cmd.T_target).copy(), depth=np.asarray(depth_in).copy()
-                              if depth_tick else None))
+                              if depth_tick else None,
+                              **({k: np.asarray(getattr(astate.perception, k)).copy()
+                                  for k in ("n_points", "m_tam", "found")} if hasattr(astate, "perception") else {})))
         done = np.asarray(met.success) | np.asarray(met.unstable)
         if done.all():
             break
@@ -241,15 +265,29 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         raise ValueError(f"batch: allowed an integer >= 1; got {batch}")
     cache: dict = {}
 
-    def run_batch(cell: Cell, method: str, seeds):
-        if cell.key not in cache:
+    def episodes(cell: Cell) -> Episodes:
+        key = model_key(cell)  # cells differing only in motion and speed share the scene and compiled programs
+        if key not in cache:
             cache.clear()
-            cache[cell.key] = Episodes(cell, backend, lc)
-        ep = cache[cell.key]
-        if backend == "cpu":
-            return run_cpu(ep, method, seeds)[0]
+            cache[key] = Episodes(cell, backend, lc)
+        return cache[key]
+
+    def run_batch(cells, methods, seeds):
+        ep = episodes(cells[0])
+        if backend == "cpu":  # one cell and method a batch (the C MuJoCo env holds one motion profile)
+            ep.use_cell(cells[0])
+            return run_cpu(ep, methods[0], seeds)[0]
         from dbpf_jax.loop_mjx import run_mjx
 
-        return run_mjx(ep, method, seeds)[0]
+        out = run_mjx(ep, list(methods), seeds, cells=list(cells))[0]
+        run_batch.batch_used = max(getattr(run_batch, "batch_used", 0) or 0, ep.batch_used)
+        return out
 
+    def group(cell: Cell, method: str):
+        """MJX: one batch for every cell of a scene and every DBPF variant (they share one program)."""
+        if backend == "cpu":
+            return cell.key, method
+        return model_key(cell), "dbpf" if method.startswith("dbpf") else method
+
+    run_batch.group = group
     return run_batch, backend, device, batch

@@ -30,6 +30,7 @@ from dbpf_jax.loop import Episodes
 from dbpf_jax.sweep import TrialResult
 
 DEPTH_KEY_OFFSET = 100000  # fold_in offset of the depth-noise keys (as run_cpu)
+MEMORY_FRACTION = 0.8  # of each device's memory limit a compiled chunk may plan to use
 
 
 def _camera_pose(cam_xpos: jax.Array, cam_xmat: jax.Array) -> jax.Array:
@@ -55,7 +56,7 @@ def _tick_tables(ep: Episodes) -> tuple[np.ndarray, np.ndarray]:
 def _make_fns(ep: Episodes, record: bool):
     """The jitted (init, chunk) programs of one Episodes (built once, cached on it)."""
     cfg = ep.cfg.agent
-    p = ep.env.params
+    p0 = ep.env.params  # motion and speed come in as arguments (`dyn`): cells sharing the scene share the program
     intr = cfg.intr
     n_ticks, chunk_ticks = ep.n_ticks, ep.cfg.chunk_ticks
     bin_size = ep.sc.scenario.bin_size
@@ -66,15 +67,20 @@ def _make_fns(ep: Episodes, record: bool):
     t_table, due_table = jnp.asarray(t_np), jnp.asarray(due_np)
     H, W = intr.height, intr.width
 
-    def init_one(key):
+    def with_dyn(dyn):
+        return p0.replace(motion=dyn[0], speed=dyn[1])
+
+    def init_one(key, dyn):
+        p = with_dyn(dyn)
         k_env, k_ctrl, k_sens = jax.random.split(key, 3)
         es = sim.reset(p, k_env)
         q = sim.observe(p, es)["q"]
         return dict(env=es, agent=ep.init(jnp.asarray(q, jnp.float32), k_ctrl), marker_state=sensors.marker_init(),
                     marker=jnp.zeros(3, jnp.float32), k_sens=k_sens, mode_max=jnp.asarray(0, jnp.int32))
 
-    def tick(k, c, abl):
+    def tick(k, c, abl, dyn):
         """One control tick of one episode; k () int32 is the batch's shared tick index."""
+        p = with_dyn(dyn)
         es = c["env"]
         obs = sim.observe(p, es)
         t = t_table[k]
@@ -111,22 +117,23 @@ def _make_fns(ep: Episodes, record: bool):
                    mode_max=jnp.maximum(c["mode_max"], cmd.mode.astype(jnp.int32)))
         return new, (cmd.mode, es.data.qpos[np.array(p.ids["arm_qpos"])], cmd.T_target, cmd.q)
 
-    v_tick = jax.vmap(tick, in_axes=(None, 0, None))
+    v_tick = jax.vmap(tick, in_axes=(None, 0, 0, 0))  # per episode: state, ablation switches, (motion, speed)
 
     def all_done(c):
         m = c["env"].tick.metrics
         return jnp.all(m.success | m.unstable)
 
-    def chunk(carry, abl):
-        """`chunk_ticks` ticks of the batch; carry = (k, n_run, batched state)."""
+    def chunk(carry, abl, dyn):
+        """`chunk_ticks` ticks of the batch; carry = (k, n_run, batched state); abl and dyn = (motion, speed)
+        per episode, so the ablations of Table I and cells differing in motion share one batch."""
 
-        ys_shape = jax.eval_shape(lambda c: v_tick(jnp.int32(0), c, abl)[1], carry[2])
+        ys_shape = jax.eval_shape(lambda c: v_tick(jnp.int32(0), c, abl, dyn)[1], carry[2])
         no_ys = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), ys_shape)
 
         def body(cr, _):
             k, n_run, c = cr
             active = (k < n_ticks) & ~all_done(c)  # () shared by the batch: a real branch
-            c, ys = jax.lax.cond(active, lambda c: v_tick(k, c, abl), lambda c: (c, no_ys), c)
+            c, ys = jax.lax.cond(active, lambda c: v_tick(k, c, abl, dyn), lambda c: (c, no_ys), c)
             return (k + 1, n_run + active.astype(jnp.int32), c), ((active, *ys) if record else None)
 
         return jax.lax.scan(body, carry, None, length=chunk_ticks)
@@ -141,45 +148,151 @@ def _fns(ep: Episodes, record: bool):
     return cache[record]
 
 
-def initial_carry(ep: Episodes, seeds, record: bool = False, devices=None):
-    """The first carry (k, n_run, batched state) of len(seeds) episodes, padded to a multiple of the device count
-    and sharded over the devices (default: all local ones), with the jitted chunk program: (carry, chunk, B_pad)."""
-    seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise ValueError("seeds: allowed a non-empty list of integers; got []")
+def episode_args(ep: Episodes, methods, cells, B_pad: int):
+    """Per-episode program arguments, padded to B_pad by repeating the last: the ablation switches
+    (task.Ablation with (B_pad,) leaves) and dyn = (motion (B_pad,), speed (B_pad, 2)).
+
+    methods: one name or one per episode (DBPF and its ablations); cells: None (ep.cell) or one per episode,
+    each sharing ep's scene (`loop.model_key`).
+    """
+    from dbpf_jax.loop import model_key, motion_arrays
+
+    n = len(methods) if not isinstance(methods, str) else (len(cells) if cells is not None else 1)
+    methods = [methods] * n if isinstance(methods, str) else list(methods)
+    cells = [ep.cell] * len(methods) if cells is None else list(cells)
+    if len(cells) != len(methods):
+        raise ValueError(f"cells: allowed one per episode ({len(methods)}); got {len(cells)}")
+    for c in cells:
+        if model_key(c) != model_key(ep.cell):
+            raise ValueError(f"cells: allowed cells with the scene {model_key(ep.cell)}; got {model_key(c)}")
+    pad = lambda xs: list(xs) + [xs[-1]] * (B_pad - len(xs))  # noqa: E731
+    abls = [task.Ablation.for_method(m) for m in pad(methods)]
+    abl = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *abls)
+    dyns = [motion_arrays(c) for c in pad(cells)]
+    return abl, (jnp.stack([d[0] for d in dyns]), jnp.stack([d[1] for d in dyns]))
+
+
+def _keys_and_sharding(seeds, devices):
     devices = list(jax.devices() if devices is None else devices)
     B_pad = math.ceil(len(seeds) / len(devices)) * len(devices)
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds + [seeds[-1]] * (B_pad - len(seeds))])  # (B_pad, 2)
-    sharding = NamedSharding(Mesh(np.array(devices), ("ep",)), P("ep"))
+    return keys, NamedSharding(Mesh(np.array(devices), ("ep",)), P("ep")), B_pad
+
+
+def device_memory_limit(devices=None) -> int | None:
+    """Smallest memory limit (bytes) of the devices, None where they report none (CPU)."""
+    try:
+        lims = [(d.memory_stats() or {}).get("bytes_limit") for d in (devices or jax.devices())]
+    except Exception:  # noqa: BLE001  (CPU devices have no memory stats)
+        return None
+    return min(lims) if lims and all(lims) else None
+
+
+def chunk_memory(ep: Episodes, batch: int, record: bool = False, devices=None) -> int | None:
+    """Bytes per device the compiled chunk program of `batch` episodes plans to use (XLA's memory analysis:
+    arguments + outputs - donated aliases + temporaries), None where XLA gives no analysis. Compiles the
+    program (kept for the run) but allocates nothing."""
+    keys, sharding, B_pad = _keys_and_sharding(list(range(batch)), devices)
     init, chunk = _fns(ep, record)
-    state = jax.device_put(init(jax.device_put(keys, sharding)), sharding)
-    return (jnp.int32(0), jnp.int32(0), state), chunk, B_pad
+    abl, dyn = episode_args(ep, "dbpf", [ep.cell] * B_pad, B_pad)
+    shapes = jax.eval_shape(init, keys, dyn)
+    state = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+    scalar = jax.ShapeDtypeStruct((), jnp.int32)
+    m = chunk.lower((scalar, scalar, state), abl, dyn).compile()
+    m = m.memory_analysis()
+    if m is None:
+        return None
+    return int(m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes + m.temp_size_in_bytes)
 
 
-def run_mjx(ep: Episodes, method: str, seeds, record: bool = False,
-            devices=None) -> tuple[list[TrialResult], list[dict]]:
-    """Run len(seeds) episodes of one method on the MJX back end, sharded over all local devices.
+def fit_batch(ep: Episodes, want: int, record: bool = False, devices=None) -> tuple[int, int | None]:
+    """The largest episode batch <= want (a multiple of the device count) whose chunk program fits
+    MEMORY_FRACTION of each device's memory, and its planned bytes per device. Where the devices report no
+    limit (CPU), `want`. Memory grows about linearly in the batch, so one or two compiles settle it."""
+    n_dev = len(devices or jax.devices())
+    limit = device_memory_limit(devices)
+    batch = max(n_dev, math.ceil(want / n_dev) * n_dev)
+    if limit is None:
+        return want, None
+    budget, seen = MEMORY_FRACTION * limit, []
+    while True:
+        need = chunk_memory(ep, batch, False, devices)
+        if need is None or need <= budget or batch <= n_dev:
+            return min(want, batch), need
+        seen.append((batch, need))
+        if len(seen) >= 2:  # a line through the last two: fixed cost + cost per episode
+            (b1, m1), (b2, m2) = seen[-2:]
+            per = (m1 - m2) / (b1 - b2)
+            new = (budget - (m2 - per * b2)) / per if per > 0 else batch * budget / need
+        else:
+            new = batch * budget / need
+        batch = max(n_dev, min(batch - n_dev, int(new) // n_dev * n_dev))
+
+
+def initial_carry(ep: Episodes, seeds, record: bool = False, devices=None, methods="dbpf", cells=None):
+    """The first carry (k, n_run, batched state) of len(seeds) episodes, padded to a multiple of the device count
+    and sharded over the devices (default: all local ones), the jitted chunk program and its per-episode
+    arguments: (carry, chunk, B_pad, (abl, dyn)); see `episode_args` for methods and cells."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds: allowed a non-empty list of integers; got []")
+    keys, sharding, B_pad = _keys_and_sharding(seeds, devices)
+    init, chunk = _fns(ep, record)
+    if isinstance(methods, str):
+        methods = [methods] * len(seeds)
+    abl, dyn = jax.device_put(episode_args(ep, methods, cells, B_pad), sharding)
+    state = jax.device_put(init(jax.device_put(keys, sharding), dyn), sharding)
+    return (jnp.int32(0), jnp.int32(0), state), chunk, B_pad, (abl, dyn)
+
+
+def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
+            cells=None) -> tuple[list[TrialResult], list[dict]]:
+    """Run len(seeds) episodes on the MJX back end, sharded over all local devices.
 
     Args:
         ep: a loop.Episodes built with backend "mjx".
-        method: a task.Ablation method name ("dbpf", "dbpf-no-vm", ...).
+        method: a task.Ablation method name ("dbpf", "dbpf-no-vm", ...), or one per episode.
+        cells: None (ep.cell), or one Cell per episode sharing ep's scene (`loop.model_key`).
         seeds: one integer seed per episode (the same seed gives the same episode as run_cpu).
         record: also return a per-tick trace as run_cpu does: t, mode (B,), q (B, 7) after the step,
             T_target (B, 4, 4), and the joint command q_cmd (B, 7).
         devices: the devices the batch is sharded over (default: all local devices).
+
+    The batch is run in pieces where it does not fit the device memory (`fit_batch`); `ep.batch_used` tells.
 
     Returns:
         (results, trace): one TrialResult per seed, and the trace ([] unless record).
     """
     if ep.backend != "mjx":
         raise ValueError(f"ep.backend: run_mjx needs 'mjx'; got {ep.backend!r}")
-    abl = task.Ablation.for_method(method)
+    seeds = [int(s) for s in seeds]
+    methods = [method] * len(seeds) if isinstance(method, str) else list(method)
+    cells = [ep.cell] * len(seeds) if cells is None else list(cells)
+    if len(methods) != len(seeds) or len(cells) != len(seeds):
+        raise ValueError(f"method, cells: allowed one or one per seed ({len(seeds)}); got {len(methods)}, "
+                         f"{len(cells)}")
+    fits = ep.__dict__.setdefault("_fit_batch", {})
+    if (len(seeds), record) not in fits:
+        fits[(len(seeds), record)] = fit_batch(ep, len(seeds), record, devices)[0]
+    B_fit = fits[(len(seeds), record)]
+    ep.batch_used = B_fit
+    if B_fit < len(seeds):  # the batch does not fit the device memory: run it in pieces that do
+        fits[(B_fit, record)] = B_fit
+        results, trace = [], []
+        for i in range(0, len(seeds), B_fit):
+            n = len(seeds[i:i + B_fit])
+            pad = lambda xs: xs[i:i + n] + [xs[i + n - 1]] * (B_fit - n)  # noqa: E731  (one shape for all)
+            r, tr = run_mjx(ep, pad(methods), pad(seeds), record, devices, pad(cells))
+            results += r[:n]
+            trace += tr
+        ep.batch_used = B_fit
+        return results, trace
     B = len(seeds)
-    carry, chunk, _ = initial_carry(ep, seeds, record, devices)
+    carry, chunk, _, (abl, dyn) = initial_carry(ep, seeds, record, devices, methods, cells)
     trace = []
     while True:
         k0 = int(carry[0])
-        carry, ys = chunk(carry, abl)
+        carry, ys = chunk(carry, abl, dyn)
         if record:
             active, mode, q, T, q_cmd = (np.asarray(y) for y in ys)
             for j in np.flatnonzero(active):

@@ -27,8 +27,13 @@ class TrialResult:
     unstable: bool = False
 
 
-# run_batch(cell, method, seeds) -> one TrialResult per seed
-BatchRunner = Callable[[Cell, str, Sequence[int]], list[TrialResult]]
+# run_batch(cells, methods, seeds) -> one TrialResult per episode (three lists of equal length). A runner may
+# carry `group(cell, method) -> key`: trials with equal keys may share a batch (default: one cell and method).
+BatchRunner = Callable[[Sequence[Cell], Sequence[str], Sequence[int]], list[TrialResult]]
+
+
+def one_cell_and_method(cell: Cell, method: str):
+    return cell.key, method
 
 
 def peak_host_memory_mb() -> float:
@@ -53,7 +58,8 @@ def pending(cfg: SweepConfig, done: set) -> list[tuple[Cell, str, int]]:
 
 def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, backend: str, device: str,
               progress: bool = True, max_trials: int | None = None) -> dict:
-    """Run every trial of `cfg` not yet in `db`, `batch` episodes at a time (one (cell, method) per batch).
+    """Run every trial of `cfg` not yet in `db`, `batch` episodes at a time; a batch holds trials of one group
+    (`run_batch.group`, default one (cell, method)).
 
     Returns:
         {"ran": trials run now, "skipped": already done, "wall_s": seconds, "peak_host_mb", "peak_device_mb"}
@@ -68,17 +74,17 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
             todo = todo[:max_trials]
         bar = tqdm(total=cfg.n_trials, initial=cfg.n_trials - len(pending(cfg, done)), unit="trial",
                    desc=cfg.name, disable=not progress, dynamic_ncols=True)
-        groups: dict[tuple[str, str], list[tuple[Cell, str, int]]] = {}
+        group = getattr(run_batch, "group", one_cell_and_method)
+        groups: dict[object, list[tuple[Cell, str, int]]] = {}
         for c, m, t in todo:
-            groups.setdefault((c.key, m), []).append((c, m, t))
+            groups.setdefault(group(c, m), []).append((c, m, t))
         ran = 0
         try:
             for items in groups.values():
                 for i in range(0, len(items), batch):
                     chunk = items[i:i + batch]
-                    cell, method = chunk[0][0], chunk[0][1]
-                    seeds = [cfg.trial_seed(cell, method, t) for _, _, t in chunk]
-                    results = run_batch(cell, method, seeds)
+                    seeds = [cfg.trial_seed(c, m, t) for c, m, t in chunk]
+                    results = run_batch([c for c, _, _ in chunk], [m for _, m, _ in chunk], seeds)
                     rows = []
                     for (c, m, t), s, r in zip(chunk, seeds, results):
                         rows.append(dict(sweep=cfg.name, cell=c.key, method=m, trial=t, seed=s,
@@ -94,7 +100,9 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
         finally:
             bar.close()
             peak_dev = peak_device_memory_mb()
-            store.log_run(cfg.name, t0, ran, backend, device, batch, peak_dev or peak_host_memory_mb(),
+            # the batch the runner really used (it may shrink a batch to fit the device memory)
+            used = getattr(run_batch, "batch_used", None) or batch
+            store.log_run(cfg.name, t0, ran, backend, device, used, peak_dev or peak_host_memory_mb(),
                           note=f"pid {os.getpid()}")
     return {"ran": ran, "skipped": len(done), "wall_s": time.time() - t0, "peak_host_mb": peak_host_memory_mb(),
             "peak_device_mb": peak_device_memory_mb()}

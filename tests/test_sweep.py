@@ -12,10 +12,11 @@ class Recorder:
         self.calls = []
         self.fail_after = fail_after
 
-    def __call__(self, cell, method, seeds):
+    def __call__(self, cells, methods, seeds):
         if self.fail_after is not None and len(self.calls) >= self.fail_after:
             raise KeyboardInterrupt
-        self.calls.append((cell.key, method, tuple(seeds)))
+        assert len({c.key for c in cells}) == 1 and len(set(methods)) == 1  # default group: one cell and method
+        self.calls.append((cells[0].key, methods[0], tuple(seeds)))
         return [TrialResult(success=s % 2 == 0, total_time=float(s % 7), collision=False, failure="",
                             picked_object=0) for s in seeds]
 

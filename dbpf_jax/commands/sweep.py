@@ -9,6 +9,9 @@ def add_arguments(p):
     p.add_argument("--backend", choices=("auto", "mjx", "cpu"), default="auto",
                    help="physics back end: MJX on a GPU, C MuJoCo on a CPU (auto picks by the JAX platform)")
     p.add_argument("--trials", type=int, default=None, help="override run.trials (e.g. a reduced CPU run)")
+    p.add_argument("--methods", default=None,
+                   help="comma-separated subset of the config's method.name to run now (the rest can follow later "
+                        "into the same database)")
     p.add_argument("--batch", type=int, default=None, help="episodes a batch (default: fit the device memory)")
     p.add_argument("--quality", choices=("full", "fast"), default="full",
                    help="controller preset: the paper's settings, or a small one (low resolution, small K) for tests")
@@ -25,6 +28,12 @@ def main(args) -> int:
         if args.trials < 1:
             raise SystemExit(f"--trials: allowed an integer >= 1; got {args.trials}")
         cfg = dataclasses.replace(cfg, trials=args.trials)
+    if args.methods is not None:
+        want = [m.strip() for m in args.methods.split(",") if m.strip()]
+        bad = [m for m in want if m not in cfg.methods]
+        if not want or bad:
+            raise SystemExit(f"--methods: allowed a comma-separated subset of {list(cfg.methods)}; got {args.methods!r}")
+        cfg = dataclasses.replace(cfg, methods=tuple(m for m in cfg.methods if m in want))
     from dbpf_jax.loop import make_batch_runner
 
     runner, backend, device, batch = make_batch_runner(cfg, backend=args.backend, batch=args.batch,
