@@ -7,11 +7,13 @@ lift, retries), the approach speed and the projection of every command into the 
 (controller.project_command, the same maximum joint velocity). What differs is how the tool is moved while
 tracking, and what the task model sees:
 
-  * "spa" (Sense-Plan-Act): the picking pose is taken once, from the first depth frame with a reachable
-    candidate while observing; the world is then assumed static (the bin frame is frozen at the sensing time, no
-    prediction). OMPL RRT-Connect plans offline from the current joints to the IK of the pre-grasp pose against
-    the static scene only (table, conveyor: not the bin), Ruckig time-parameterises it, and it runs open loop;
-    then the open-loop straight approach and the pick. A failed plan or pick senses again.
+  * "spa" (Sense-Plan-Act): the picking pose is taken once a trial, from the first depth frame with a reachable
+    candidate once the bin is at rest (Kalman speed below 1 cm/s; after 6 s of observing a bin that does not
+    stop, as in the fully dynamic scene, it senses anyway); the world is then assumed static (the bin frame is
+    frozen at the sensing time, no prediction). OMPL RRT-Connect plans offline from the current joints to the IK
+    of the pre-grasp pose against the static scene only (table, conveyor, pedestal: not the bin), Ruckig
+    time-parameterises it, and it runs open loop; then the open-loop straight approach and the pick. A failed
+    plan senses again; a failed pick does not (the trial is lost).
   * "pbvs" (position-based visual servoing): every depth frame gives a new pose (no resight, no TAM terms); the
     tool servos to the predicted pre-grasp pose, twist = K (pose error) + the Kalman bin velocity, joint velocity
     by the damped Jacobian pseudo-inverse; then the open-loop approach to the predicted pose over the last 10 cm.
@@ -72,6 +74,9 @@ class BaselineConfig:
         jerk_scale: fraction of the Franka jerk limits used by the time parameterisation.
         traj_seconds: longest trajectory kept (s); n_wp: most waypoints of a path.
         rrt_time: RRT-Connect time budget per plan (s).
+        spa_rest_speed, spa_settle_updates, spa_wait: SPA senses when the Kalman bin speed is below
+            spa_rest_speed (m/s) after spa_settle_updates marker fixes, or after spa_wait s of observing a bin
+            that does not stop (fully dynamic).
         prm_nodes, prm_k: roadmap size and neighbours.
     """
 
@@ -86,6 +91,9 @@ class BaselineConfig:
     traj_seconds: float = 8.0
     n_wp: int = 16
     rrt_time: float = 2.0
+    spa_rest_speed: float = 0.01
+    spa_settle_updates: int = 15
+    spa_wait: float = 6.0
     prm_nodes: int = 300
     prm_k: int = 8
 
@@ -232,8 +240,14 @@ def make_baseline(name: str, cfg, params, scorer, planner=None, bc: BaselineConf
         mode = state.task.mode
         sensing = (mode == task.Mode.WAIT) | (mode == task.Mode.OBSERVE)
         if name == "spa":  # a static world: the bin frozen at the sensing time, no prediction
-            sensing = sensing | ((mode == task.Mode.TRACK) & ~state.plan.ok)
-            T_bin = jnp.where(sensing, T_bin_kf, state.T_bin_hold)
+            # sense once a trial: when the bin is at rest (or has not come to rest after spa_wait s of
+            # observing), and again only if no plan was found (nothing executed yet)
+            at_rest = (kf.n_updates >= bc.spa_settle_updates) & (jnp.linalg.norm(v_bin[:2]) < bc.spa_rest_speed)
+            waited = (mode == task.Mode.OBSERVE) & (state.task.t_mode >= bc.spa_wait)
+            first = state.task.n_retry == 0
+            replan = (mode == task.Mode.TRACK) & ~state.plan.ok
+            sense_ok = (sensing & first & (at_rest | waited)) | replan
+            T_bin = jnp.where(sensing | replan, T_bin_kf, state.T_bin_hold)
             r_task, v_task = jnp.zeros(3), jnp.zeros(3)
         else:
             T_bin, r_task, v_task = T_bin_kf, r, v_bin
@@ -253,7 +267,7 @@ def make_baseline(name: str, cfg, params, scorer, planner=None, bc: BaselineConf
             else:
                 q_goal, ok = state.q_goal, jnp.asarray(False)
             if name == "spa":
-                found = found & sensing
+                found = found & sense_ok
             p = task.Perception(fresh=jnp.asarray(True), found=found, s_opt=s.T_opt, n_points=out.n_points,
                                 m_tam=jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0))
             return p, q_goal, ok
@@ -330,7 +344,8 @@ def make_baseline(name: str, cfg, params, scorer, planner=None, bc: BaselineConf
         n_empty = state.n_empty + (depth_tick & ~p.found).astype(jnp.int32)
         new = BaselineState(kf=kf, task=ts, perception=p, key=key, q_cmd=q_cmd, qd_cmd=qd_cmd, tick=state.tick + 1,
                             plan=plan, T_bin_hold=T_bin, q_goal=q_goal, goal_ok=goal_ok, T_app_start=T_app_start,
-                            T_lift=T_lift, n_frames=state.n_frames + jnp.asarray(depth_tick, jnp.int32), n_empty=n_empty)
+                            T_lift=T_lift, n_frames=state.n_frames + jnp.asarray(depth_tick, jnp.int32),
+                            n_empty=n_empty)
         cmd = DBPFCommand(q=q_cmd, qd=qd_cmd, vacuum=out.vacuum, mode=new_mode, T_target=out.T_target,
                           safe_stop=safe_stop, d_dynamic=jnp.asarray(FAR))
         return new, cmd
