@@ -266,7 +266,10 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
     cache: dict = {}
 
     def episodes(cell: Cell) -> Episodes:
-        key = model_key(cell)  # cells differing only in motion and speed share the scene and compiled programs
+        # MJX: cells differing only in motion and speed share the scene and compiled programs. CPU: one Episodes a
+        # cell, because CpuEnv's jitted reset / pre-step read env.params when first traced, so a later use_cell
+        # would not reach them (every cell of a scene ran with the first cell's motion).
+        key = model_key(cell) if backend == "mjx" else cell.key
         if key not in cache:
             cache.clear()
             cache[key] = Episodes(cell, backend, lc)
