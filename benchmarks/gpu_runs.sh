@@ -4,7 +4,8 @@
 #   benchmarks/gpu_runs.sh STAGE...      (on the device machine, from the repository root; writes under $OUT)
 #
 # Stages:
-#   tables12  Table I (5 methods) and Table II's DBPF rows, 100 trials a cell, MJX, full preset
+#   table1    Table I (5 methods), 100 trials a cell, MJX, full preset
+#   table2    Table II's DBPF rows, 100 trials a cell (the baselines run on the C MuJoCo back end)
 #   table3    Table III, 100 trials a cell
 #   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes
 #
@@ -32,8 +33,9 @@ sweep() {  # name db-stem [extra sweep args]
 
 for stage in "$@"; do
   case $stage in
-    tables12)
-      sweep table1 table1_gpu
+    table1)
+      sweep table1 table1_gpu ;;
+    table2)
       sweep table2 table2_gpu --methods dbpf ;;
     table3)
       sweep table3 table3_gpu ;;

@@ -59,7 +59,7 @@ class TaskConfig:
     standoff: float = 0.10
     observe_height: float = 0.42
     alpha_v: float = 0.05
-    press: float = 0.015
+    press: float = 0.03
     f_contact: float = 1.0
     lift: float = 0.25
     approach_timeout: float = 4.0
@@ -274,6 +274,10 @@ def task_step(cfg: TaskConfig, abl: Ablation, st: TaskState, u: TaskInputs) -> t
     press = _shift(s_tar2, cfg.press * n_z2)
     press = jnp.where(abl.vm > 0.5, press, st2.T_open_loop)
     lift = _shift(s_now2, jnp.array([0.0, 0.0, cfg.lift]) + u.r)
+    # Pick: keep the cup pressed on the surface, moving with the bin, until the vacuum sensor reports the seal;
+    # only then lift (lifting at once pulls the cup off before the seal forms)
+    seal_hold = _shift(s_tar2, 0.5 * cfg.press * n_z2)
+    lift = jnp.where(u.attached, lift, seal_hold)
     hold = u.T_tool
     m = new_mode
     T_target = jnp.select(

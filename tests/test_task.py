@@ -61,6 +61,10 @@ def test_mode_sequence_wait_to_done():
     np.testing.assert_allclose(out.v_ref, [0.06, 0.0, -0.05], atol=1e-6)  # v_bin + alpha_v N_z (Eq. 10)
     st, out = step(st, _inputs(0.06, S_OPT, force=3.0))
     assert int(st.mode) == Mode.PICK and bool(out.vacuum)
+    # no seal yet: the cup stays pressed on the surface (half the press depth past it), it does not lift
+    np.testing.assert_allclose(out.T_target[:3, 3], S_OPT[:3, 3] + 0.5 * CFG.press * S_OPT[:3, 2], atol=1e-6)
+    st, out = step(st, _inputs(0.07, S_OPT, attached=True))
+    np.testing.assert_allclose(out.T_target[:3, 3], S_OPT[:3, 3] + jnp.array([0.0, 0.0, CFG.lift]), atol=1e-6)
     lifted = S_OPT.at[2, 3].add(0.25)
     st, out = step(st, _inputs(0.08, lifted, attached=True))
     assert int(st.mode) == Mode.DONE
