@@ -135,7 +135,11 @@ class Episodes:
         if model_key(cell) != model_key(self.cell):
             raise ValueError(f"cell: allowed a cell with the scene {model_key(self.cell)}; got {model_key(cell)}")
         motion, speed = motion_arrays(cell)
-        self.env.params = self.env.params.replace(motion=motion, speed=speed)
+        params = self.env.params.replace(motion=motion, speed=speed)
+        if self.backend == "cpu":
+            self.env.set_params(params)  # CpuEnv's jitted pieces read the params when traced: rebuilt
+        else:
+            self.env.params = params  # run_mjx passes motion and speed as arguments
         self.cell = cell
 
     # ------------------------------------------------------------------------------------------- results
@@ -266,10 +270,9 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
     cache: dict = {}
 
     def episodes(cell: Cell) -> Episodes:
-        # MJX: cells differing only in motion and speed share the scene and compiled programs. CPU: one Episodes a
-        # cell, because CpuEnv's jitted reset / pre-step read env.params when first traced, so a later use_cell
-        # would not reach them (every cell of a scene ran with the first cell's motion).
-        key = model_key(cell) if backend == "mjx" else cell.key
+        # cells differing only in motion and speed share the scene (and on MJX the compiled programs); on the CPU
+        # use_cell rebuilds CpuEnv's jitted pieces, which read the params when first traced
+        key = model_key(cell)
         if key not in cache:
             cache.clear()
             cache[key] = Episodes(cell, backend, lc)

@@ -46,13 +46,18 @@ class CpuEnv:
 
     def __init__(self, sc: scene.Scene, cfg: EnvConfig = EnvConfig(), threads: int | None = None):
         self.scene = sc
-        self.params = p = make_params(sc, cfg)
         self.ids = sc.ids
         self._pool = concurrent.futures.ThreadPoolExecutor(threads or min(8, os.cpu_count() or 1))
+        self._welds = np.asarray(sc.ids["weld"])
+        self.set_params(make_params(sc, cfg))
+
+    def set_params(self, p) -> None:
+        """Use the sim.Params `p` (e.g. another motion profile of the same scene) from the next reset on; the
+        jitted pieces read the params when traced, so they are rebuilt here."""
+        self.params = p
         self._pre = jax.jit(jax.vmap(self._pre_one))
         self._post = jax.jit(jax.vmap(lambda t, ph, v, bad: post_tick(p, t, ph, v, bad)))
         self._init = jax.jit(jax.vmap(lambda k: self._init_one(k)))
-        self._welds = np.asarray(sc.ids["weld"])
 
     # -- jitted pieces shared with the MJX back end
     def _init_one(self, key):

@@ -23,6 +23,7 @@ def test_use_cell_gives_the_episodes_of_a_fresh_build():
     b = Cell("small", 1, "cluttered", "disturbed", 0.08)
     lc = loop.LoopConfig.quality("fast")
     shared = loop.Episodes(a, "cpu", lc)
+    shared.env.reset_batch(jax.numpy.stack([jax.random.PRNGKey(0)]))  # traced with cell a's motion first
     shared.use_cell(b)
     fresh = loop.Episodes(b, "cpu", lc)
     keys = jax.numpy.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(4)])
