@@ -134,6 +134,8 @@ class Episodes:
         profile and speed change, so nothing is rebuilt or recompiled."""
         if model_key(cell) != model_key(self.cell):
             raise ValueError(f"cell: allowed a cell with the scene {model_key(self.cell)}; got {model_key(cell)}")
+        if cell == self.cell:
+            return
         motion, speed = motion_arrays(cell)
         params = self.env.params.replace(motion=motion, speed=speed)
         if self.backend == "cpu":
