@@ -3,9 +3,9 @@
 What they share with DBPF, for a fair comparison: the marker + Kalman filter (predict.py), the suction pose
 generation and selection (perception.perceive, select.select_pose with the same TAMN scorer as a reachability
 gate), the task model (task.task_step: Wait, Observe, Track, Approach with the contact-force vacuum, Pick with the
-lift, retries), the approach speed and the projection of every command into the Franka limits
-(controller.project_command, the same maximum joint velocity). What differs is how the tool is moved while
-tracking, and what the task model sees:
+lift; PBVS and LSPPA retry after a failed approach, SPA does not), the approach speed and the projection of every
+command into the Franka limits (controller.project_command, the same maximum joint velocity). What differs is how
+the tool is moved while tracking, and what the task model sees:
 
   * "spa" (Sense-Plan-Act): the picking pose is taken once a trial, from the first depth frame with a reachable
     candidate once the bin is at rest (Kalman speed below 1 cm/s; after 6 s of observing a bin that does not
@@ -20,7 +20,8 @@ tracking, and what the task model sees:
   * "lsppa" (Loop-Sense-Predict-Plan-Act, after Akinola et al. 2021): every depth frame's pose (Eq. 4 with TAMN:
     TAMN in place of their reachability check) is predicted by the Kalman filter and re-planned online with the
     PRM over a roadmap built once (static collision only), seeded with the previous solution; the new trajectory
-    starts from the state of the one being executed (blending, continuous in q, qd, qdd); open-loop approach to
+    starts from the state of the one being executed (blending: continuous in q and qd, qdd taken from the old
+    trajectory's samples); open-loop approach to
     the predicted pose when close.
 
 The approach of all three is the task model's no-VM approach (Ablation vm = 0): a straight line, timed, to the
