@@ -38,7 +38,7 @@ text = lowered.as_text()
 print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same),
                       motion=np.asarray(dyn[0]).tolist(), vm=np.asarray(abl.vm).tolist(),
                       rs=np.asarray(abl.rs).tolist(), speed=np.asarray(dyn[1]).tolist(),
-                      split=text.count('sdy.sharding<@mesh, [{"ep"}') + text.count("devices=[2"),
+                      split=text.count('sdy.sharding<@mesh, [{{"ep"}}') + text.count("devices=[2"),
                       n_args=len(jax.tree_util.tree_leaves((state, abl, dyn))))))
 """
 
