@@ -36,7 +36,7 @@ for stage in "$@"; do
     table1)
       sweep table1 table1_gpu ;;
     table2)
-      sweep table2 table2_gpu --methods dbpf ;;
+      sweep "${TABLE2_CONFIG:-table2}" table2_gpu --methods dbpf ;;
     table3)
       sweep table3 table3_gpu ;;
     bench)
