@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dbpf_jax import agent, collision, robot, scene, sensors, sim, task
+from dbpf_jax.experiments import BASELINES as BASELINE_METHODS
 from dbpf_jax.experiments import Cell, SweepConfig
 from dbpf_jax.sweep import TrialResult
 
@@ -271,18 +272,24 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         raise ValueError(f"batch: allowed an integer >= 1; got {batch}")
     cache: dict = {}
 
-    def episodes(cell: Cell) -> Episodes:
+    def backend_of(method: str) -> str:
+        # the baselines' planners are host code (OMPL through pure_callback): they run on the C MuJoCo back end
+        # even where DBPF runs on MJX (their jitted controller step still runs on the default device)
+        return "cpu" if method in BASELINE_METHODS else backend
+
+    def episodes(cell: Cell, be: str) -> Episodes:
         # cells differing only in motion and speed share the scene (and on MJX the compiled programs); on the CPU
         # use_cell rebuilds CpuEnv's jitted pieces, which read the params when first traced
-        key = model_key(cell)
+        key = (be, model_key(cell))
         if key not in cache:
             cache.clear()
-            cache[key] = Episodes(cell, backend, lc)
+            cache[key] = Episodes(cell, be, lc)
         return cache[key]
 
     def run_batch(cells, methods, seeds):
-        ep = episodes(cells[0])
-        if backend == "cpu":  # one cell and method a batch (the C MuJoCo env holds one motion profile)
+        be = backend_of(methods[0])
+        ep = episodes(cells[0], be)
+        if be == "cpu":  # one cell and method a batch (the C MuJoCo env holds one motion profile)
             ep.use_cell(cells[0])
             return run_cpu(ep, methods[0], seeds)[0]
         from dbpf_jax.loop_mjx import run_mjx
@@ -293,9 +300,9 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
 
     def group(cell: Cell, method: str):
         """MJX: one batch for every cell of a scene and every DBPF variant (they share one program)."""
-        if backend == "cpu":
+        if backend_of(method) == "cpu":
             return cell.key, method
-        return model_key(cell), "dbpf" if method.startswith("dbpf") else method
+        return model_key(cell), "dbpf"
 
     run_batch.group = group
     return run_batch, backend, device, batch
