@@ -8,6 +8,7 @@
 #   table2    Table II's DBPF rows, 100 trials a cell (the baselines run on the C MuJoCo back end)
 #   table3    Table III, 100 trials a cell
 #   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes
+#   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl; ../shared/device/wheels.sh),
 # .gpu (panda_description from example-robot-data, and results/*.sqlite of an earlier, interrupted call: the
@@ -42,6 +43,8 @@ for stage in "$@"; do
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
+    profile)
+      python3 benchmarks/loop_profile.py --full --out "$OUT" 2>&1 | grep -v warp | tail -12 ;;
     *) echo "unknown stage $stage" >&2; exit 2 ;;
   esac
 done

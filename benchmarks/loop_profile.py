@@ -1,0 +1,103 @@
+"""What one closed-loop tick costs, part by part, on MJX: env step, wrist depth frame, marker line of sight, and the
+controller step with and without a depth frame (perception + TAMN selection vs Kalman + task model + MPPI).
+
+Each part is the vmapped function `loop_mjx` runs, jitted alone over a batch of episodes at a reset state, timed
+with benchmarks/_timing.timed (compile apart, blocked on the outputs). The per-tick share weighs each part by its
+rate: env and controller every tick (50 Hz), marker 30 Hz, depth and perception 10 Hz.
+
+    python benchmarks/loop_profile.py --out DIR                 # CPU: batch 2, fast preset, 1 object
+    python benchmarks/loop_profile.py --out DIR --full          # GPU: batch 500, full preset, 11 objects
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from _timing import timed  # noqa: E402
+from dbpf_jax import agent, loop, sensors, sim, task  # noqa: E402
+from dbpf_jax.experiments import Cell  # noqa: E402
+from dbpf_jax.loop_mjx import _camera_pose, _kinematics  # noqa: E402
+
+
+def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
+    p, cfg = ep.env.params, ep.cfg.agent
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(B)])
+    es = jax.jit(jax.vmap(lambda k: sim.reset(p, k)))(keys)
+    q = jax.vmap(lambda s: sim.observe(p, s)["q"])(es).astype(jnp.float32)
+    astate = jax.jit(jax.vmap(ep.init))(q, keys)
+    cmd = sim.Command(q=q, qd=jnp.zeros_like(q), vacuum=jnp.zeros(B, bool))
+    abl = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,)), task.Ablation.for_method("dbpf"))
+    wrist, env_cam = int(ep.wrist_cam), int(ep.env_cam)
+    bin_z, bin_size = float(ep.info["bin_z"]), ep.sc.scenario.bin_size
+
+    env_step = jax.jit(jax.vmap(lambda s, c: sim.step(p, s, c)))
+
+    def depth_one(s):
+        d = _kinematics(p.mx, s.data)
+        T = _camera_pose(d.cam_xpos[wrist], d.cam_xmat[wrist])
+        return sensors.depth_image_mjx(p.mx, d, T, cfg.intr, bodyexclude=int(ep.flange_body))
+
+    def marker_one(s):
+        d = _kinematics(p.mx, s.data)
+        xy = sim.observe(p, s)["bin_pose"][:2]
+        T_bin = jnp.eye(4).at[:3, 3].set(jnp.array([xy[0], xy[1], bin_z]))
+        return sensors.marker_line_of_sight(p.mx, d, d.cam_xpos[env_cam], T_bin, bin_size, int(ep.bin_body))
+
+    depth = jax.jit(jax.vmap(depth_one))
+    marker = jax.jit(jax.vmap(marker_one))
+    img = depth(es)
+    obs = agent.DBPFObs(t=jnp.full(B, 3.0), q=q, qd=jnp.zeros_like(q), force=jnp.zeros(B),
+                        attached=jnp.zeros(B, bool), depth=img, marker=jnp.tile(jnp.array([0.0, -0.5, 0.0]), (B, 1)),
+                        has_marker=jnp.ones(B, bool))
+    step = jax.jit(jax.vmap(ep.step, in_axes=(0, 0, 0, None)))
+    parts = {
+        "env step (5 physics steps)": (env_step, (es, cmd), 1.0),
+        "marker line of sight": (marker, (es,), 30.0 / 50.0),
+        "wrist depth frame (ray cast)": (depth, (es,), 1.0 / cfg.depth_every),
+        "controller, no depth frame": (step, (astate, obs, abl, jnp.asarray(False)), 1.0 - 1.0 / cfg.depth_every),
+        "controller, depth frame (perception + TAMN)": (step, (astate, obs, abl, jnp.asarray(True)),
+                                                        1.0 / cfg.depth_every),
+    }
+    rows = []
+    for name, (f, args, rate) in parts.items():
+        c, med, best = timed(f, *args, reps=reps)
+        rows.append(dict(part=name, compile_s=c, median_ms=1e3 * med, min_ms=1e3 * best, per_tick_weight=rate,
+                         per_tick_ms=1e3 * med * rate))
+        print(json.dumps(rows[-1]), flush=True)
+    total = sum(r["per_tick_ms"] for r in rows)
+    for r in rows:
+        r["share"] = r["per_tick_ms"] / total
+    return dict(batch=B, device=jax.devices()[0].device_kind, platform=platform.node(), rows=rows,
+                per_tick_ms=total, episode_ticks_per_s=B / (total / 1e3))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--full", action="store_true", help="GPU sizes: batch 500, full preset, 11 objects")
+    ap.add_argument("--batch", type=int, default=None)
+    ap.add_argument("--reps", type=int, default=None)
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args(argv)
+    if a.full:
+        cell, lc, B, reps = Cell("middle", 11, "cluttered", "constant", 0.08), loop.LoopConfig.quality("full"), 500, 5
+    else:
+        cell, lc, B, reps = Cell("middle", 1, "cluttered", "constant", 0.08), loop.LoopConfig.quality("fast"), 2, 2
+    B, reps = a.batch or B, a.reps or reps
+    out = profile(loop.Episodes(cell, "mjx", lc), B, reps)
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "loop_profile.json").write_text(json.dumps(out, indent=1))
+    print(json.dumps({k: v for k, v in out.items() if k != "rows"}))
+
+
+if __name__ == "__main__":
+    main()
