@@ -27,22 +27,7 @@ def main(argv: list[str] | None = None) -> int:
         mod.add_arguments(p)
         mods[name] = mod
     args = parser.parse_args(argv)
-    _compilation_cache()
+    from dbpf_jax.paths import enable_compilation_cache
+
+    enable_compilation_cache()  # a second run of a command, or a program compiled twice in one run, loads it
     return int(mods[args.command].main(args) or 0)
-
-
-def _compilation_cache() -> None:
-    """JAX's persistent compilation cache outside the repository (DBPF_JAX_CACHE, default
-    ~/.cache/dbpf_jax/jax): a second run of a command, or a program compiled twice in one run, loads it."""
-    import os
-    from pathlib import Path
-
-    import jax
-
-    path = os.environ.get("DBPF_JAX_CACHE", str(Path.home() / ".cache" / "dbpf_jax" / "jax"))
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -60,8 +60,7 @@ def model_key(cell: Cell) -> str:
 
 def motion_arrays(cell: Cell) -> tuple[jax.Array, jax.Array]:
     """The motion code () int32 and speed (2,) (min, max) of a cell, as sim.Params holds them."""
-    lo, hi = cell.speed if isinstance(cell.speed, tuple) else (cell.speed, cell.speed)
-    return jnp.int32(sim.MOTION_CODE[cell.motion]), jnp.asarray([lo, hi], jnp.float32)
+    return sim.motion_arrays(cell.motion, cell.speed)
 
 
 @functools.lru_cache(maxsize=16)

@@ -152,13 +152,11 @@ def episode_args(ep: Episodes, methods, cells, B_pad: int):
     """Per-episode program arguments, padded to B_pad by repeating the last: the ablation switches
     (task.Ablation with (B_pad,) leaves) and dyn = (motion (B_pad,), speed (B_pad, 2)).
 
-    methods: one name or one per episode (DBPF and its ablations); cells: None (ep.cell) or one per episode,
-    each sharing ep's scene (`loop.model_key`).
+    methods: one name per episode (DBPF and its ablations); cells: None (ep.cell) or one per episode, each
+    sharing ep's scene (`loop.model_key`).
     """
     from dbpf_jax.loop import model_key, motion_arrays
 
-    n = len(methods) if not isinstance(methods, str) else (len(cells) if cells is not None else 1)
-    methods = [methods] * n if isinstance(methods, str) else list(methods)
     cells = [ep.cell] * len(methods) if cells is None else list(cells)
     if len(cells) != len(methods):
         raise ValueError(f"cells: allowed one per episode ({len(methods)}); got {len(cells)}")
@@ -194,7 +192,7 @@ def chunk_memory(ep: Episodes, batch: int, record: bool = False, devices=None) -
     program (kept for the run) but allocates nothing."""
     keys, sharding, B_pad = _keys_and_sharding(list(range(batch)), devices)
     init, chunk = _fns(ep, record)
-    abl, dyn = episode_args(ep, "dbpf", [ep.cell] * B_pad, B_pad)
+    abl, dyn = episode_args(ep, ["dbpf"] * B_pad, None, B_pad)
     shapes = jax.eval_shape(init, keys, dyn)
     state = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
     scalar = jax.ShapeDtypeStruct((), jnp.int32)
@@ -285,7 +283,6 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
             r, tr = run_mjx(ep, pad(methods), pad(seeds), record, devices, pad(cells))
             results += r[:n]
             trace += tr
-        ep.batch_used = B_fit
         return results, trace
     B = len(seeds)
     carry, chunk, _, (abl, dyn) = initial_carry(ep, seeds, record, devices, methods, cells)

@@ -128,18 +128,24 @@ def _static_ids(ids: dict) -> dict:
     return {k: (tuple(int(x) for x in v) if isinstance(v, np.ndarray) else int(v)) for k, v in ids.items()}
 
 
+def motion_arrays(motion: str, speed) -> tuple[jax.Array, jax.Array]:
+    """Params.motion () int32 and Params.speed (2,) (min, max) of a motion name and a speed (m/s or (min, max))."""
+    lo, hi = speed if isinstance(speed, tuple) else (speed, speed)
+    return jnp.int32(MOTION_CODE[motion]), jnp.asarray([lo, hi], jnp.float32)
+
+
 def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Params:
     """Host side: the arrays of a built scene (mx: an mjx.Model of sc.model, put here if None)."""
     from mujoco import mjx
 
     s, info = sc.scenario, sc.info
-    lo, hi = (s.speed, s.speed) if not isinstance(s.speed, tuple) else s.speed
     ph = s.physics
     urdf = robot.parse_urdf(robot.description_dir() / "urdf" / "panda.urdf")
+    motion, speed = motion_arrays(s.motion, s.speed)
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return Params(
         mx=mjx.put_model(sc.model) if mx is None else mx, layouts=f(sc.layouts),
-        motion=jnp.int32(MOTION_CODE[s.motion]), speed=f([lo, hi]),
+        motion=motion, speed=speed,
         bin_start=f(info["bin_start"][:2]), rim_z=f(scene.BIN_Z + s.bin_size[2]),
         obj_radius=f([np.linalg.norm(o["half"]) for o in sc.objects]),
         box_c=f(info["static_centres"]), box_h=f(info["static_half"]), box_R=f(info["static_rot"]),

@@ -41,10 +41,9 @@ def _summary(results, trace) -> dict:
 _CHILD = """
 import json, os, sys
 import jax
-cache = os.environ.get("DBPF_JAX_CACHE", os.path.expanduser("~/.cache/dbpf_jax/jax"))
-jax.config.update("jax_compilation_cache_dir", cache)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 sys.path.insert(0, {root!r})
+from dbpf_jax.paths import enable_compilation_cache
+enable_compilation_cache(0.5)
 from tests.test_loop_mjx import CELL, SEEDS, _config, _summary
 from dbpf_jax import loop
 from dbpf_jax.loop_mjx import run_mjx
