@@ -9,6 +9,7 @@
 #   table3    Table III, 100 trials a cell
 #   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes
 #   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes
+#   stability benchmarks/mjx_stability.py: physics-only blow-ups under physics variants, float32 and float64
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl; ../shared/device/wheels.sh),
 # .gpu (panda_description from example-robot-data, and results/*.sqlite of an earlier, interrupted call: the
@@ -35,16 +36,20 @@ sweep() {  # name db-stem [extra sweep args]
 for stage in "$@"; do
   case $stage in
     table1)
-      sweep table1 table1_gpu ;;
+      sweep table1 table1_gpu ${SWEEP_ARGS:-} ;;
     table2)
-      sweep "${TABLE2_CONFIG:-table2}" table2_gpu --methods dbpf ;;
+      sweep "${TABLE2_CONFIG:-table2}" table2_gpu --methods dbpf ${SWEEP_ARGS:-} ;;
     table3)
-      sweep table3 table3_gpu ;;
+      sweep table3 table3_gpu ${SWEEP_ARGS:-} ;;
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
     profile)
       python3 benchmarks/loop_profile.py --full --out "$OUT" 2>&1 | grep -v warp | tail -12 ;;
+    stability)
+      python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
+      JAX_ENABLE_X64=1 python3 benchmarks/mjx_stability.py --out "$OUT" --variants base \
+        ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp ;;
     *) echo "unknown stage $stage" >&2; exit 2 ;;
   esac
 done

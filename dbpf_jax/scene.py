@@ -60,12 +60,16 @@ BIN, OBJ, TOOL = 2, 4, 16  # contype bits
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
     """Physics options. dt = 4 ms with 5 substeps gives the 50 Hz control tick; 4 ms keeps the stiffest servo
-    (kp/armature) and box stacks stable with Newton while halving the cost of the usual 2 ms."""
+    (kp/armature) and box stacks stable with Newton while halving the cost of the usual 2 ms. C MuJoCo solves with
+    `iterations` / `ls_iterations`; MJX's float32 solver needs more (`mjx_iterations` / `mjx_ls_iterations`,
+    sim.mjx_model) to keep the 11-object pile stable."""
 
     dt: float = 0.004
     substeps: int = 5
     iterations: int = 4
     ls_iterations: int = 6
+    mjx_iterations: int = 12
+    mjx_ls_iterations: int = 12
     kp: tuple = (2000.0, 2000.0, 1500.0, 1500.0, 800.0, 600.0, 300.0)
     kv: tuple = (200.0, 200.0, 150.0, 150.0, 60.0, 50.0, 25.0)
     armature: float = 0.1
@@ -75,6 +79,9 @@ class PhysicsConfig:
             raise ValueError(f"PhysicsConfig.dt must be in [0.0005, 0.01] s, got {self.dt}")
         if not 1 <= self.substeps <= 100:
             raise ValueError(f"PhysicsConfig.substeps must be in [1, 100], got {self.substeps}")
+        for f in ("iterations", "ls_iterations", "mjx_iterations", "mjx_ls_iterations"):
+            if not 1 <= getattr(self, f) <= 100:
+                raise ValueError(f"PhysicsConfig.{f} must be in [1, 100], got {getattr(self, f)}")
         if len(self.kp) != 7 or len(self.kv) != 7:
             raise ValueError("PhysicsConfig.kp and .kv must have 7 entries (one per joint)")
 

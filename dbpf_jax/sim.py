@@ -134,6 +134,23 @@ def motion_arrays(motion: str, speed) -> tuple[jax.Array, jax.Array]:
     return jnp.int32(MOTION_CODE[motion]), jnp.asarray([lo, hi], jnp.float32)
 
 
+def mjx_model(sc: scene.Scene, impl: str = "jax"):
+    """The scene's model on MJX, with MJX's own solver iterations (PhysicsConfig.mjx_iterations, _ls_iterations).
+
+    MJX's float32 Newton solver does not converge in C MuJoCo's 4 iterations / 6 line-search steps for the
+    11-object pile: 4.5 % of the episodes blew up within 3 s with the arm at rest (0 of the same 92 episodes on C
+    MuJoCo), and 0 of 2,048 with 12 / 12 (benchmarks/mjx_stability.py, benchmarks/README.md).
+    """
+    import copy
+
+    from mujoco import mjx
+
+    ph = sc.scenario.physics
+    m = copy.deepcopy(sc.model)
+    m.opt.iterations, m.opt.ls_iterations = ph.mjx_iterations, ph.mjx_ls_iterations
+    return mjx.put_model(m, impl=impl)
+
+
 def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Params:
     """Host side: the arrays of a built scene (mx: an mjx.Model of sc.model, put here if None)."""
     from mujoco import mjx
@@ -144,7 +161,7 @@ def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Param
     motion, speed = motion_arrays(s.motion, s.speed)
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return Params(
-        mx=mjx.put_model(sc.model) if mx is None else mx, layouts=f(sc.layouts),
+        mx=mjx_model(sc) if mx is None else mx, layouts=f(sc.layouts),
         motion=motion, speed=speed,
         bin_start=f(info["bin_start"][:2]), rim_z=f(scene.BIN_Z + s.bin_size[2]),
         obj_radius=f([np.linalg.norm(o["half"]) for o in sc.objects]),
@@ -448,7 +465,7 @@ class MjxEnv:
         from mujoco import mjx
 
         self.scene = sc
-        self.params = make_params(sc, cfg, mjx.put_model(sc.model, impl=impl))
+        self.params = make_params(sc, cfg, mjx_model(sc, impl))
 
     def reset(self, key):
         return reset(self.params, key)
