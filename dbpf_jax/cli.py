@@ -31,3 +31,7 @@ def main(argv: list[str] | None = None) -> int:
 
     enable_compilation_cache()  # a second run of a command, or a program compiled twice in one run, loads it
     return int(mods[args.command].main(args) or 0)
+
+
+if __name__ == "__main__":  # python -m dbpf_jax.cli (the GPU script runs it so)
+    sys.exit(main())
