@@ -17,8 +17,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from dbpf_jax import collision, poses, predict, robot, task
 from dbpf_jax import perception as perc
-from dbpf_jax import predict, robot, task
 from dbpf_jax import select as sel
 from dbpf_jax.controller import ControllerConfig, ControllerParams, Observation, make_controller
 from dbpf_jax.costs import CostWeights
@@ -38,6 +38,10 @@ class DBPFConfig:
         more strongly (w_consistency 0.15) so the target does not jump between equally good candidates.
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
+        grasp_clearance: candidates whose wrist (link 7, flange, tool and camera spheres: rigid with the tool
+            pose) comes closer than this (m) to the estimated bin at the pressed pose, the contact pose or
+            backed off along the approach (grasp_backoff, m) are dropped (collision.grasp_clearance), unless the
+            bin is out of the collision cost (no-DO). The planner's margin eps_env would hold the cup short of them.
     """
 
     controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5))
@@ -50,6 +54,8 @@ class DBPFConfig:
     depth_every: int = 5
     eps_env: float = 0.02
     reanchor_q: float = 0.05
+    grasp_clearance: float = 0.01
+    grasp_backoff: tuple = (0.05, 0.10)
 
     def __post_init__(self):
         if self.task.n_min > self.intr.width * self.intr.height:
@@ -57,6 +63,10 @@ class DBPFConfig:
                              f"{self.intr.width} x {self.intr.height} pixels; use task.scaled_n_min")
         if self.depth_every < 1:
             raise ValueError(f"DBPFConfig.depth_every must be >= 1 tick, got {self.depth_every}")
+        if not 0.0 <= self.grasp_clearance <= 0.1:
+            raise ValueError(f"DBPFConfig.grasp_clearance must be in [0, 0.1] m, got {self.grasp_clearance}")
+        if not all(0.0 < b <= 0.5 for b in self.grasp_backoff):
+            raise ValueError(f"DBPFConfig.grasp_backoff entries must be in (0, 0.5] m, got {self.grasp_backoff}")
         if not 0.0 <= self.lookahead <= 2.0:
             raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
 
@@ -140,6 +150,7 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
     c_init, c_step = make_controller(cfg.controller, params.ctrl)
     dt = cfg.controller.dt_ctrl
     tc = cfg.task
+    grasp_offsets = jnp.asarray((0.5 * tc.press, 0.0) + tuple(-b for b in cfg.grasp_backoff))
 
     def init(q: jax.Array, key: jax.Array) -> DBPFState:
         k1, k2 = jax.random.split(key)
@@ -163,8 +174,13 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
             T_cam = robot.camera_pose(panda, obs.q)
             out = perc.perceive(obs.depth, T_cam, T_bin, params.bin_lo, params.bin_hi, k_perc, cfg.intr,
                                 cfg.perception)
+            c = out.candidates
+            S = jax.vmap(lambda p_, n_: poses.suction_pose(p_, n_, T_tool[:3, 0]))(c.position, c.normal)
+            clear = collision.grasp_clearance(panda, params.ctrl.bin_cuboids, kf.x[:3], params.ctrl.bin_z, S,
+                                              grasp_offsets) >= cfg.grasp_clearance
+            c = c.replace(valid=c.valid & (clear | (abl.do < 0.5)))
             sp = params.select.replace(w=params.select.w * jnp.array([abl.tam, abl.tam, 1.0, 1.0, 1.0]))
-            s = sel.select_pose(sp, scorer, out.candidates, T_tool, state.task.s_prev, state.task.has_prev,
+            s = sel.select_pose(sp, scorer, c, T_tool, state.task.s_prev, state.task.has_prev,
                                 v_bin, jnp.asarray(tc.alpha_v))
             m_tam = jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0)  # no-TAM: Alg. 1 has no TAM test
             found = s.found & kf.initialized

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dbpf_jax import bins
-from dbpf_jax.robot import Panda
+from dbpf_jax.robot import Panda, link_poses
 
 FAR = 10.0  # distance reported when a scene has no obstacle (m)
 
@@ -158,6 +158,36 @@ def bin_distances(local: Cuboids, pose: jax.Array, z: jax.Array | float, x: jax.
     dy = x[..., 1] - pose[..., 1, None]
     p_bin = jnp.stack([c * dx + s * dy, -s * dx + c * dy, x[..., 2] - z], -1)  # R_z(yaw)^T (x - t)
     return scene_sdf(local, p_bin) - r
+
+
+def grasp_clearance(panda: Panda, local: Cuboids, pose: jax.Array, z: jax.Array | float, T_tool: jax.Array,
+                    offsets: jax.Array) -> jax.Array:
+    """Smallest bin distance of the wrist (link 7, flange, tool and camera spheres) with the tool at candidate
+    poses, moved along their approach axes.
+
+    These spheres are rigid with the tool frame, so a candidate's pose fixes them whatever the arm's joints: the
+    planner's own collision model says, before planning, whether the wrist fits where the cup must go.
+
+    Args:
+        local, pose, z: the bin (bin_local), its planar pose (3,) and frame height, as in bin_distances.
+        T_tool: (N, 4, 4) tool (cup tip) poses; their z axis is the approach direction.
+        offsets: (D,) shifts along the approach axis (m; + = deeper, past the pose; - = backed off).
+    Returns:
+        (N,) min over the D shifts and the spheres of (bin SDF - radius) (m).
+    """
+    link = np.asarray(panda.sphere_link)  # static (concrete) in every caller, as in pair_blocks
+    sel = np.flatnonzero(link >= 7)
+    Ls = link_poses(panda, jnp.zeros(7, T_tool.dtype))
+    T_flange_7 = jnp.linalg.inv(Ls[8]) @ Ls[7]  # constant: joint 8 is fixed
+    c = panda.sphere_center[sel]
+    is7 = jnp.asarray(link[sel] == 7)
+    c_flange = jnp.where(is7[:, None], c @ T_flange_7[:3, :3].T + T_flange_7[:3, 3], c)  # (M, 3)
+    T_tool_flange = jnp.linalg.inv(panda.T_flange_tool)
+    T_flange = T_tool @ T_tool_flange  # (N, 4, 4)
+    x = jnp.einsum("nij,mj->nmi", T_flange[:, :3, :3], c_flange) + T_flange[:, None, :3, 3]  # (N, M, 3)
+    x = x[:, None] + offsets[None, :, None, None] * T_tool[:, None, None, :3, 2]  # (N, D, M, 3)
+    d = bin_distances(local, pose, z, x, panda.sphere_radius[sel])  # (N, D, M)
+    return jnp.min(d, axis=(1, 2))
 
 
 # ----------------------------------------------------------------------------------------- self-collision

@@ -243,7 +243,9 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
             on_tick(k, state, cmd, np.asarray(depth_in))
         if record:
             trace.append(dict(t=t, mode=modes.copy(), q=np.asarray(obs["q"]).copy(),
-                              T_target=np.asarray(cmd.T_target).copy(), depth=np.asarray(depth_in).copy()
+                              T_target=np.asarray(cmd.T_target).copy(), d_dynamic=np.asarray(cmd.d_dynamic).copy(),
+                              force=np.asarray(obs["contact_force"]).copy(),
+                              bin_pose=np.asarray(obs["bin_pose"]).copy(), depth=np.asarray(depth_in).copy()
                               if depth_tick else None,
                               **({k: np.asarray(getattr(astate.perception, k)).copy()
                                   for k in ("n_points", "m_tam", "found")} if hasattr(astate, "perception") else {})))

@@ -42,6 +42,9 @@ class TaskConfig:
         observe_height: tool height above the bin floor while observing and surpassing (m).
         alpha_v: approach speed along the surface normal (m/s), Eq. 10.
         press: how far past the surface the approach target lies (m), so the cup presses on.
+        seal_press: how far past the pose of the first contact the cup is held in Pick until the seal (m): the
+            contact, not the perceived surface, says where the object is, and a light press does not push or
+            tip it.
         f_contact: axial contact force that switches the vacuum on (N).
         lift: lift height above the contact point (m).
         approach_timeout, seal_timeout: seconds before a failed approach / seal returns to Observe.
@@ -60,6 +63,7 @@ class TaskConfig:
     observe_height: float = 0.42
     alpha_v: float = 0.05
     press: float = 0.03
+    seal_press: float = 0.005
     f_contact: float = 1.0
     lift: float = 0.25
     approach_timeout: float = 4.0
@@ -118,13 +122,15 @@ class TaskState:
     n_surpass: jax.Array  # () int32 decisions for Surpass
     n_retry: jax.Array  # () int32 returns to Observe
     surpass_run: jax.Array  # () int32 consecutive Surpass decisions
+    T_contact: jax.Array  # (4, 4) tool pose at the first contact of this Pick, in the estimated bin frame
 
 
 def init_task() -> TaskState:
     z = jnp.asarray(0, jnp.int32)
     return TaskState(mode=jnp.asarray(int(Mode.WAIT), jnp.int32), t_mode=jnp.asarray(0.0), s_bin=jnp.eye(4),
                      has_target=jnp.asarray(False), s_prev=jnp.eye(4), has_prev=jnp.asarray(False),
-                     T_open_loop=jnp.eye(4), n_track=z, n_surpass=z, n_retry=z, surpass_run=z)
+                     T_open_loop=jnp.eye(4), n_track=z, n_surpass=z, n_retry=z, surpass_run=z,
+                     T_contact=jnp.eye(4))
 
 
 @flax.struct.dataclass
@@ -255,12 +261,14 @@ def task_step(cfg: TaskConfig, abl: Ablation, st: TaskState, u: TaskInputs) -> t
     t_app = cfg.standoff / cfg.alpha_v
     T_ol = _shift(s_tar, t_app * u.v_bin + cfg.press * n_z)
     T_open_loop = jnp.where(start_approach, T_ol, st.T_open_loop)
+    start_pick = (new_mode == Mode.PICK) & (mode != Mode.PICK)
+    T_contact = jnp.where(start_pick, T_bin_inv @ u.T_tool, st.T_contact)
 
     s_now2 = u.T_bin @ s_bin
     st2 = TaskState(mode=new_mode, t_mode=jnp.where(new_mode == mode, st.t_mode + u.dt, 0.0), s_bin=s_bin,
                     has_target=has_target, s_prev=s_now2, has_prev=has_prev, T_open_loop=T_open_loop,
                     n_track=st.n_track + (deciding & track), n_surpass=st.n_surpass + surpassed,
-                    n_retry=st.n_retry + retry, surpass_run=surpass_run)
+                    n_retry=st.n_retry + retry, surpass_run=surpass_run, T_contact=T_contact)
 
     # --- what the optimiser gets in the new mode
     s_tar2 = _shift(s_now2, u.r)
@@ -274,9 +282,10 @@ def task_step(cfg: TaskConfig, abl: Ablation, st: TaskState, u: TaskInputs) -> t
     press = _shift(s_tar2, cfg.press * n_z2)
     press = jnp.where(abl.vm > 0.5, press, st2.T_open_loop)
     lift = _shift(s_now2, jnp.array([0.0, 0.0, cfg.lift]) + u.r)
-    # Pick: keep the cup pressed on the surface, moving with the bin, until the vacuum sensor reports the seal;
-    # only then lift (lifting at once pulls the cup off before the seal forms)
-    seal_hold = _shift(s_tar2, 0.5 * cfg.press * n_z2)
+    # Pick: keep the cup lightly pressed where it first touched, moving with the bin, until the vacuum sensor
+    # reports the seal; only then lift (lifting at once pulls the cup off before the seal forms)
+    contact_now = _shift(u.T_bin @ T_contact, u.r)
+    seal_hold = _shift(contact_now, cfg.seal_press * contact_now[:3, 2])
     lift = jnp.where(u.attached, lift, seal_hold)
     hold = u.T_tool
     m = new_mode

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from dbpf_jax import collision, costs, robot
+from dbpf_jax import bins, collision, costs, robot
 
 
 def rot(axis, angle):
@@ -165,3 +165,35 @@ def test_cost_terms_closed_form(panda):
     np.testing.assert_allclose(costs.env_collision_cost(jnp.array([[0.1], [0.02]]), jnp.array([[-0.01], [0.5]]),
                                                         1.0, 2.0, 0.05, 10.0), [10 * (0.03 + 2 * 0.06)], rtol=1e-5)
     np.testing.assert_allclose(costs.self_collision_cost(jnp.array([0.0, 0.02]), 0.01, 100.0), [1.0, 0.0], atol=1e-6)
+
+
+def test_grasp_clearance_matches_the_arms_wrist_spheres(panda):
+    """The wrist spheres placed from the tool pose alone are the arm's own (FK) spheres, and their bin
+    distances, shifted along the approach axis, are the brute-force NumPy minimum."""
+    rng = np.random.default_rng(5)
+    q = rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), (12, 7)).astype(np.float32)
+    T = np.asarray(jax.vmap(lambda a: robot.tool_pose(panda, a))(jnp.asarray(q)))
+    X = np.asarray(jax.vmap(lambda a: robot.sphere_positions(panda, a))(jnp.asarray(q)))  # (N, S, 3)
+    link, rad = np.asarray(panda.sphere_link), np.asarray(panda.sphere_radius)
+    wrist = link >= 7
+    local = collision.bin_local((0.41, 0.30, 0.15))
+    pose, z0 = jnp.array([0.45, 0.05, 0.3]), 0.2
+    offsets = np.array([0.015, 0.0, -0.05, -0.1], np.float32)
+    got = np.asarray(jax.jit(lambda T_, o_: collision.grasp_clearance(panda, local, pose, z0, T_, o_))(
+        jnp.asarray(T), jnp.asarray(offsets)))
+    # reference: the FK spheres moved along the tool z axis, the bin's five boxes by NumPy in the bin frame
+    c, s = np.cos(0.3), np.sin(0.3)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    boxes_c, boxes_h = bins.bin_cuboids((0.41, 0.30, 0.15))
+    ref = []
+    for n in range(len(q)):
+        d_min = np.inf
+        for o in offsets:
+            p = X[n, wrist] + o * T[n, :3, 2]
+            pb = (p - np.array([0.45, 0.05, z0])) @ R
+            for bc, bh in zip(np.asarray(boxes_c), np.asarray(boxes_h)):
+                e = np.abs(pb - bc) - bh
+                sdf = np.linalg.norm(np.maximum(e, 0), axis=-1) + np.minimum(e.max(-1), 0)
+                d_min = min(d_min, np.min(sdf - rad[wrist]))
+        ref.append(d_min)
+    np.testing.assert_allclose(got, ref, atol=2e-5)

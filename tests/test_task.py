@@ -59,10 +59,15 @@ def test_mode_sequence_wait_to_done():
     st, out = step(st, _inputs(0.04, out.T_target))  # tool at the hover pose -> approach
     assert int(st.mode) == Mode.APPROACH
     np.testing.assert_allclose(out.v_ref, [0.06, 0.0, -0.05], atol=1e-6)  # v_bin + alpha_v N_z (Eq. 10)
-    st, out = step(st, _inputs(0.06, S_OPT, force=3.0))
+    touch = S_OPT.at[2, 3].add(0.01)  # the object's surface is 1 cm above the perceived one
+    st, out = step(st, _inputs(0.06, touch, force=3.0))
     assert int(st.mode) == Mode.PICK and bool(out.vacuum)
-    # no seal yet: the cup stays pressed on the surface (half the press depth past it), it does not lift
-    np.testing.assert_allclose(out.T_target[:3, 3], S_OPT[:3, 3] + 0.5 * CFG.press * S_OPT[:3, 2], atol=1e-6)
+    # no seal yet: the cup is held lightly pressed where it touched (not where perception put the surface),
+    # riding with the bin, and does not lift
+    np.testing.assert_allclose(out.T_target[:3, 3], touch[:3, 3] + CFG.seal_press * S_OPT[:3, 2], atol=1e-6)
+    st, out = step(st, _inputs(0.065, touch, bin_x=0.02))
+    np.testing.assert_allclose(out.T_target[:3, 3], touch[:3, 3] + CFG.seal_press * S_OPT[:3, 2]
+                               + jnp.array([0.02, 0.0, 0.0]), atol=1e-6)
     st, out = step(st, _inputs(0.07, S_OPT, attached=True))
     np.testing.assert_allclose(out.T_target[:3, 3], S_OPT[:3, 3] + jnp.array([0.0, 0.0, CFG.lift]), atol=1e-6)
     lifted = S_OPT.at[2, 3].add(0.25)
