@@ -29,7 +29,8 @@ sweep() {  # name db-stem [extra sweep args]
   local name=$1 stem=$2; shift 2
   [ -f ".gpu/results/$stem.sqlite" ] && cp ".gpu/results/$stem.sqlite" "$OUT/$stem.sqlite"
   /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
-    --no-progress "$@" 2> >(grep -E "Maximum resident|Elapsed" >&2)
+    --no-progress "$@" \
+    2> >(grep -v -i -E "warp|^\s+(Average|Page size|Swaps|File system|Socket|Signals|Minor|Major|Voluntary|Involuntary|Percent|System time|User time|Command|Exit status)" >&2)
   python3 -m dbpf_jax.cli report "$OUT/$stem.sqlite" --plots "$OUT/$stem.png" --out "$OUT/$stem.md" || true
 }
 

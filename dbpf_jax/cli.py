@@ -30,7 +30,10 @@ def main(argv: list[str] | None = None) -> int:
     from dbpf_jax.paths import enable_compilation_cache
 
     enable_compilation_cache()  # a second run of a command, or a program compiled twice in one run, loads it
-    return int(mods[args.command].main(args) or 0)
+    try:
+        return int(mods[args.command].main(args) or 0)
+    except (ValueError, FileNotFoundError) as e:  # bad input (a config field, a path): one line, not a traceback
+        parser.exit(2, f"dbpf {args.command}: error: {e}\n")
 
 
 if __name__ == "__main__":  # python -m dbpf_jax.cli (the GPU script runs it so)

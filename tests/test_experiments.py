@@ -76,3 +76,15 @@ def test_summary_and_table_match_hand_computation():
     assert s["sr"] == 50.0 and s["cr"] == 25.0 and s["tt_mean"] == 5.0 and math.isclose(s["tt_std"], 1.0)
     md = table_markdown(rows, "Table I")
     assert "| Ours-Full | 50% | 5.0 ± 1.0 | 25% | 4 |" in md
+
+
+def test_cli_runs_as_a_module():
+    """`python -m dbpf_jax.cli` (the GPU script's entry point) runs the CLI: a bad config is reported, exit 2."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "dbpf_jax.cli", "sweep", "no_such_config", "--db", "x.sqlite"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2
+    assert "dbpf sweep: error: config 'no_such_config' not found" in out.stderr
+    assert "Traceback" not in out.stderr
