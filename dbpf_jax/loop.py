@@ -248,7 +248,10 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
                               bin_pose=np.asarray(obs["bin_pose"]).copy(), depth=np.asarray(depth_in).copy()
                               if depth_tick else None,
                               **({k: np.asarray(getattr(astate.perception, k)).copy()
-                                  for k in ("n_points", "m_tam", "found")} if hasattr(astate, "perception") else {})))
+                                  for k in ("n_points", "m_tam", "found", "s_opt")} if hasattr(astate, "perception")
+                                 else {}),
+                              **({"s_prev": np.asarray(astate.task.s_prev).copy()} if hasattr(astate, "task")
+                                 else {})))
         done = np.asarray(met.success) | np.asarray(met.unstable)
         if done.all():
             break
