@@ -17,7 +17,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from dbpf_jax import collision, poses, predict, robot, task
+from dbpf_jax import collision, predict, robot, task
 from dbpf_jax import perception as perc
 from dbpf_jax import select as sel
 from dbpf_jax.controller import ControllerConfig, ControllerParams, Observation, make_controller
@@ -151,6 +151,7 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
     dt = cfg.controller.dt_ctrl
     tc = cfg.task
     grasp_offsets = jnp.asarray((0.5 * tc.press, 0.0) + tuple(-b for b in cfg.grasp_backoff))
+    wrist = collision.wrist_spheres(panda)
 
     def init(q: jax.Array, key: jax.Array) -> DBPFState:
         k1, k2 = jax.random.split(key)
@@ -174,14 +175,14 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
             T_cam = robot.camera_pose(panda, obs.q)
             out = perc.perceive(obs.depth, T_cam, T_bin, params.bin_lo, params.bin_hi, k_perc, cfg.intr,
                                 cfg.perception)
-            c = out.candidates
-            S = jax.vmap(lambda p_, n_: poses.suction_pose(p_, n_, T_tool[:3, 0]))(c.position, c.normal)
-            clear = collision.grasp_clearance(panda, params.ctrl.bin_cuboids, kf.x[:3], params.ctrl.bin_z, S,
-                                              grasp_offsets) >= cfg.grasp_clearance
-            c = c.replace(valid=c.valid & (clear | (abl.do < 0.5)))
+            def clear(S):  # the wrist fits at the candidate (no-DO: the bin is not in the planner's cost)
+                d = collision.grasp_clearance(wrist, params.ctrl.bin_cuboids, kf.x[:3], params.ctrl.bin_z, S,
+                                              grasp_offsets)
+                return (d >= cfg.grasp_clearance) | (abl.do < 0.5)
+
             sp = params.select.replace(w=params.select.w * jnp.array([abl.tam, abl.tam, 1.0, 1.0, 1.0]))
-            s = sel.select_pose(sp, scorer, c, T_tool, state.task.s_prev, state.task.has_prev,
-                                v_bin, jnp.asarray(tc.alpha_v))
+            s = sel.select_pose(sp, scorer, out.candidates, T_tool, state.task.s_prev, state.task.has_prev,
+                                v_bin, jnp.asarray(tc.alpha_v), pose_ok=clear)
             m_tam = jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0)  # no-TAM: Alg. 1 has no TAM test
             found = s.found & kf.initialized
             return task.Perception(fresh=jnp.asarray(True), found=found, s_opt=s.T_opt, n_points=out.n_points,

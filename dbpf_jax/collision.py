@@ -160,34 +160,39 @@ def bin_distances(local: Cuboids, pose: jax.Array, z: jax.Array | float, x: jax.
     return scene_sdf(local, p_bin) - r
 
 
-def grasp_clearance(panda: Panda, local: Cuboids, pose: jax.Array, z: jax.Array | float, T_tool: jax.Array,
-                    offsets: jax.Array) -> jax.Array:
-    """Smallest bin distance of the wrist (link 7, flange, tool and camera spheres) with the tool at candidate
-    poses, moved along their approach axes.
+def wrist_spheres(panda: Panda) -> tuple[jax.Array, jax.Array]:
+    """The spheres of link 7, the flange, the tool and the camera in the tool (cup tip) frame: (M, 3), (M,).
 
-    These spheres are rigid with the tool frame, so a candidate's pose fixes them whatever the arm's joints: the
-    planner's own collision model says, before planning, whether the wrist fits where the cup must go.
+    They are rigid with the tool frame (joint 8 is fixed), so a tool pose alone places them, whatever the joints.
+    Compute once per model; grasp_clearance takes them.
+    """
+    link = np.asarray(panda.sphere_link)  # static (concrete), as in pair_blocks
+    sel = np.flatnonzero(link >= 7)
+    Ls = link_poses(panda, jnp.zeros(7, panda.sphere_center.dtype))
+    T_tool_7 = jnp.linalg.inv(Ls[8] @ panda.T_flange_tool) @ Ls[7]
+    T_tool_8 = jnp.linalg.inv(panda.T_flange_tool)
+    T = jnp.where(jnp.asarray(link[sel] == 7)[:, None, None], T_tool_7, T_tool_8)  # (M, 4, 4)
+    c = jnp.einsum("mij,mj->mi", T[:, :3, :3], panda.sphere_center[sel]) + T[:, :3, 3]
+    return c, panda.sphere_radius[sel]
+
+
+def grasp_clearance(wrist: tuple[jax.Array, jax.Array], local: Cuboids, pose: jax.Array, z: jax.Array | float,
+                    T_tool: jax.Array, offsets: jax.Array) -> jax.Array:
+    """Smallest bin distance of the wrist spheres with the tool at candidate poses, moved along their approach
+    axes: the planner's own collision model says, before planning, whether the wrist fits where the cup must go.
 
     Args:
+        wrist: (centres (M, 3) in the tool frame, radii (M,)), from wrist_spheres.
         local, pose, z: the bin (bin_local), its planar pose (3,) and frame height, as in bin_distances.
         T_tool: (N, 4, 4) tool (cup tip) poses; their z axis is the approach direction.
         offsets: (D,) shifts along the approach axis (m; + = deeper, past the pose; - = backed off).
     Returns:
         (N,) min over the D shifts and the spheres of (bin SDF - radius) (m).
     """
-    link = np.asarray(panda.sphere_link)  # static (concrete) in every caller, as in pair_blocks
-    sel = np.flatnonzero(link >= 7)
-    Ls = link_poses(panda, jnp.zeros(7, T_tool.dtype))
-    T_flange_7 = jnp.linalg.inv(Ls[8]) @ Ls[7]  # constant: joint 8 is fixed
-    c = panda.sphere_center[sel]
-    is7 = jnp.asarray(link[sel] == 7)
-    c_flange = jnp.where(is7[:, None], c @ T_flange_7[:3, :3].T + T_flange_7[:3, 3], c)  # (M, 3)
-    T_tool_flange = jnp.linalg.inv(panda.T_flange_tool)
-    T_flange = T_tool @ T_tool_flange  # (N, 4, 4)
-    x = jnp.einsum("nij,mj->nmi", T_flange[:, :3, :3], c_flange) + T_flange[:, None, :3, 3]  # (N, M, 3)
+    c, r = wrist
+    x = jnp.einsum("nij,mj->nmi", T_tool[:, :3, :3], c) + T_tool[:, None, :3, 3]  # (N, M, 3)
     x = x[:, None] + offsets[None, :, None, None] * T_tool[:, None, None, :3, 2]  # (N, D, M, 3)
-    d = bin_distances(local, pose, z, x, panda.sphere_radius[sel])  # (N, D, M)
-    return jnp.min(d, axis=(1, 2))
+    return jnp.min(bin_distances(local, pose, z, x, r), axis=(1, 2))
 
 
 # ----------------------------------------------------------------------------------------- self-collision

@@ -141,7 +141,8 @@ def _check_shapes(cands: Candidates, T_t, T_prev, v_bin) -> None:
 
 
 def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t: jax.Array,
-                T_prev: jax.Array, has_prev: jax.Array, v_bin: jax.Array, alpha_v: jax.Array) -> Selection:
+                T_prev: jax.Array, has_prev: jax.Array, v_bin: jax.Array, alpha_v: jax.Array,
+                pose_ok=None) -> Selection:
     """Eq. 4 over a candidate set and its argmax. Pure and jittable; vmap it over episodes.
 
     Args:
@@ -152,6 +153,8 @@ def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t:
         T_prev: (4, 4) previous target s_{t-1}; ignored unless has_prev.
         has_prev: () bool, an s_{t-1} exists (else the consistency term is 0).
         v_bin: (3,) bin velocity (m/s); alpha_v: () approach speed of Eq. 10 (m/s).
+        pose_ok: optional candidate tool poses (N, 4, 4) -> (N,) bool; False rows count as invalid (e.g. the
+            agent's grasp-clearance test).
     """
     _check_shapes(cands, T_world_tool_t, T_prev, v_bin)
     finite = (jnp.all(jnp.isfinite(cands.position), -1) & jnp.all(jnp.isfinite(cands.normal), -1)
@@ -162,6 +165,8 @@ def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t:
     U = jnp.where(finite, cands.score, 0.0)
     x_ref = T_world_tool_t[:3, 0]
     S = jax.vmap(lambda p, nn: suction_pose(p, nn, x_ref))(pos, nrm)  # (N, 4, 4)
+    if pose_ok is not None:
+        valid = valid & pose_ok(S)
 
     scores = scorer(jnp.concatenate([T_world_tool_t[None], S], axis=0))  # (N + 1, 128)
     dirs = tam.directions(scores.shape[-1])

@@ -14,6 +14,7 @@ Batched sweeps over scenarios with equal object counts: `stack_params([env_a, en
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -141,8 +142,6 @@ def mjx_model(sc: scene.Scene, impl: str = "jax"):
     11-object pile: 4.5 % of the episodes blew up within 3 s with the arm at rest (0 of the same 92 episodes on C
     MuJoCo), and 0 of 2,048 with 12 / 12 (benchmarks/mjx_stability.py, benchmarks/README.md).
     """
-    import copy
-
     from mujoco import mjx
 
     ph = sc.scenario.physics
@@ -152,9 +151,7 @@ def mjx_model(sc: scene.Scene, impl: str = "jax"):
 
 
 def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Params:
-    """Host side: the arrays of a built scene (mx: an mjx.Model of sc.model, put here if None)."""
-    from mujoco import mjx
-
+    """Host side: the arrays of a built scene (mx: an mjx.Model of sc.model, mjx_model(sc) if None)."""
     s, info = sc.scenario, sc.info
     ph = s.physics
     urdf = robot.parse_urdf(robot.description_dir() / "urdf" / "panda.urdf")

@@ -179,7 +179,8 @@ def test_grasp_clearance_matches_the_arms_wrist_spheres(panda):
     local = collision.bin_local((0.41, 0.30, 0.15))
     pose, z0 = jnp.array([0.45, 0.05, 0.3]), 0.2
     offsets = np.array([0.015, 0.0, -0.05, -0.1], np.float32)
-    got = np.asarray(jax.jit(lambda T_, o_: collision.grasp_clearance(panda, local, pose, z0, T_, o_))(
+    spheres = collision.wrist_spheres(panda)
+    got = np.asarray(jax.jit(lambda T_, o_: collision.grasp_clearance(spheres, local, pose, z0, T_, o_))(
         jnp.asarray(T), jnp.asarray(offsets)))
     # reference: the FK spheres moved along the tool z axis, the bin's five boxes by NumPy in the bin frame
     c, s = np.cos(0.3), np.sin(0.3)
