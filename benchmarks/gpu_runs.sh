@@ -10,6 +10,7 @@
 #   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes
 #   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes
 #   stability benchmarks/mjx_stability.py: physics-only blow-ups under physics variants, float32 and float64
+#   ab        benchmarks/agent_ab.py: paired A/B of controller settings on Table I's cell (AB_ARGS: the variants)
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl; ../shared/device/wheels.sh),
 # .gpu (panda_description from example-robot-data, and results/*.sqlite of an earlier, interrupted call: the
@@ -45,6 +46,9 @@ for stage in "$@"; do
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
+    ab)
+      python3 benchmarks/agent_ab.py --backend mjx --trials "${AB_TRIALS:-100}" --out "$OUT" \
+        ${AB_ARGS:---variant base --variant perception.n_focus=0} 2>&1 | grep -v -i warp | tail -8 ;;
     profile)
       python3 benchmarks/loop_profile.py --full --out "$OUT" 2>&1 | grep -v warp | tail -12 ;;
     stability)

@@ -42,12 +42,16 @@ class DBPFConfig:
             pose) comes closer than this (m) to the estimated bin at the pressed pose, the contact pose or
             backed off along the approach (grasp_backoff, m) are dropped (collision.grasp_clearance), unless the
             bin is out of the collision cost (no-DO). The planner's margin eps_env would hold the cup short of them.
+        A quarter of the depth frame's candidates are drawn near the tracked target (perception.n_focus), so the
+        choice can stay on it: with uniform draws only, the target's object often had no candidate that passed
+        the filters, the choice jumped, and Alg. 1 answered Surpass (67 Surpass entries in 16 Table I episodes;
+        52 with the focus).
     """
 
     controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5))
     task: task.TaskConfig = task.TaskConfig(n_min=task.scaled_n_min(96, 54))  # Alg. 1's 1024 at 640 x 480
     select: sel.SelectConfig = sel.SelectConfig(w_consistency=0.15)
-    perception: perc.PerceptionConfig = perc.PerceptionConfig()
+    perception: perc.PerceptionConfig = perc.PerceptionConfig(n_focus=16)
     kalman: predict.KalmanConfig = predict.KalmanConfig()
     intr: perc.Intrinsics = perc.d435_depth(96, 54)
     lookahead: float = 0.1
@@ -77,7 +81,7 @@ class DBPFConfig:
         return DBPFConfig(controller=ControllerConfig(mppi=MPPIConfig(num_samples=particles, horizon=horizon, knots=min(8, horizon),
                                                                     sigma=0.5)),
                           task=task.TaskConfig(n_min=task.scaled_n_min(width, height)),
-                          perception=perc.PerceptionConfig(n_candidates=32), intr=intr)
+                          perception=perc.PerceptionConfig(n_candidates=32, n_focus=8), intr=intr)
 
 
 @flax.struct.dataclass
@@ -174,7 +178,7 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
         def run_perception(_):
             T_cam = robot.camera_pose(panda, obs.q)
             out = perc.perceive(obs.depth, T_cam, T_bin, params.bin_lo, params.bin_hi, k_perc, cfg.intr,
-                                cfg.perception)
+                                cfg.perception, focus=state.task.s_prev[:3, 3], has_focus=state.task.has_prev)
             def clear(S):  # the wrist fits at the candidate (no-DO: the bin is not in the planner's cost)
                 d = collision.grasp_clearance(wrist, params.ctrl.bin_cuboids, kf.x[:3], params.ctrl.bin_z, S,
                                               grasp_offsets)

@@ -109,6 +109,12 @@ class PerceptionConfig:
         max_tilt_deg: largest angle between a candidate's outward normal and the bin's up axis; steeper faces
             put the wrist and its camera onto neighbouring objects before the cup touches (measured: the cup
             stopped 4-5 cm short of 45-degree faces in the closed loop).
+        n_focus: of the N candidates, how many are drawn from the points within focus_radius of a focus point
+            (the tracked target, when there is one); the rest are drawn from the whole cloud. Without a focus
+            (or with no point near it) these are ordinary draws. Uniform draws over the whole bin give a small
+            tracked object one or two candidates a frame, often none that passes the filters, so the choice
+            jumps to another object and Alg. 1's shift test answers Surpass.
+        focus_radius: radius of the focus region (m).
     """
 
     n_candidates: int = 64
@@ -124,10 +130,17 @@ class PerceptionConfig:
     corridor_length: float = 0.15
     corridor_radius: float = 0.035
     max_tilt_deg: float = 35.0
+    n_focus: int = 0
+    focus_radius: float = 0.03
 
     def __post_init__(self):
         if not 1 <= self.n_candidates <= 4096:
             raise ValueError(f"PerceptionConfig.n_candidates must be in [1, 4096], got {self.n_candidates}")
+        if not 0 <= self.n_focus < self.n_candidates:
+            raise ValueError(f"PerceptionConfig.n_focus must be in [0, n_candidates), got {self.n_focus} "
+                             f"(n_candidates {self.n_candidates})")
+        if not self.focus_radius > 0:
+            raise ValueError(f"PerceptionConfig.focus_radius must be > 0 m, got {self.focus_radius}")
         if not 0.0 < self.max_tilt_deg <= 90.0:
             raise ValueError(f"PerceptionConfig.max_tilt_deg must be in (0, 90], got {self.max_tilt_deg}")
         if self.normal_window < 1:
@@ -458,7 +471,8 @@ def approach_clear(position: jax.Array, normal: jax.Array, T_world_bin: jax.Arra
 
 def perceive(depth: jax.Array, T_world_camera: jax.Array, T_world_bin: jax.Array, bin_lo: jax.Array,
              bin_hi: jax.Array, key: jax.Array, intr: Intrinsics,
-             cfg: PerceptionConfig = PerceptionConfig()) -> DepthPerception:
+             cfg: PerceptionConfig = PerceptionConfig(), focus: jax.Array | None = None,
+             has_focus: jax.Array | bool = False) -> DepthPerception:
     """One depth frame -> suction candidates (Section III-A).
 
     Args:
@@ -469,6 +483,8 @@ def perceive(depth: jax.Array, T_world_camera: jax.Array, T_world_bin: jax.Array
         key: PRNG key for sampling the candidate points.
         intr: camera intrinsics (static).
         cfg: static configuration.
+        focus, has_focus: (3,) world point (the tracked target) and () bool; when set, cfg.n_focus of the
+            candidates are drawn from the points within cfg.focus_radius of it.
 
     Returns:
         DepthPerception with N = cfg.n_candidates candidates sorted by U(s) = seal * wrench.
@@ -481,9 +497,16 @@ def perceive(depth: jax.Array, T_world_camera: jax.Array, T_world_bin: jax.Array
     normals, n_ok = estimate_normals(p_img, ok_img, T_world_camera[:3, 3], cfg)
     centroid = segment_centroids(p_img, ok_img, T_world_camera[:3, 3], intr, cfg)
 
-    N = cfg.n_candidates
-    g = jax.random.gumbel(key, (H * W,))
-    pick = jax.lax.top_k(jnp.where(n_ok.reshape(-1), g, -jnp.inf), N)[1]  # (N,)
+    N, F = cfg.n_candidates, cfg.n_focus
+    k_all, k_focus = jax.random.split(key) if F > 0 else (key, None)
+    ok_flat = n_ok.reshape(-1)
+    pick = jax.lax.top_k(jnp.where(ok_flat, jax.random.gumbel(k_all, (H * W,)), -jnp.inf), N - F)[1]  # (N - F,)
+    if F > 0:
+        focus = jnp.zeros(3) if focus is None else jnp.asarray(focus)
+        near = jnp.linalg.norm(points - focus, axis=-1) < cfg.focus_radius
+        near = jnp.where(jnp.asarray(has_focus) & jnp.any(ok_flat & near), near, True)  # no focus: plain draws
+        g_f = jnp.where(ok_flat & near, jax.random.gumbel(k_focus, (H * W,)), -jnp.inf)
+        pick = jnp.concatenate([jax.lax.top_k(g_f, F)[1], pick])  # duplicates fall to the NMS below
     c_ok = n_ok.reshape(-1)[pick]
     c_pos, c_n = points[pick], normals.reshape(-1, 3)[pick]
     c_cent = centroid.reshape(-1, 3)[pick]

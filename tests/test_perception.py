@@ -255,3 +255,26 @@ def test_approach_corridor_against_the_bin_walls():
     nrm = jnp.stack([n for _, n, _ in cases])
     got = perception.approach_clear(pos, nrm, T, lo, hi, 0.15, 0.035)
     assert [bool(g) for g in got] == [c[2] for c in cases]
+
+
+def test_focus_draws_candidates_near_the_tracked_target(frame):
+    """n_focus of the N draws come from points within focus_radius of the focus; without one, plain draws."""
+    depth, T, obj = frame
+    lo, hi = perception.bin_box(SIZE)
+    cfg = perception.PerceptionConfig(n_candidates=12, n_focus=6, focus_radius=0.015)
+    focus = np.array([-0.05, 0.02, 0.07])  # the box top's centre
+    f = jax.jit(lambda key, has: perception.perceive(jnp.asarray(depth), jnp.asarray(T, jnp.float32), jnp.eye(4),
+                                                     lo, hi, key, INTR, cfg, focus=jnp.asarray(focus),
+                                                     has_focus=has))
+    pts, ok = perception.back_project(jnp.asarray(depth), INTR, jnp.asarray(T, jnp.float32))
+    share = np.mean(np.linalg.norm(np.asarray(pts)[np.asarray(ok)] - focus, axis=1) < 0.015)
+    near_on, near_off = [], []
+    for i in range(8):
+        for has, acc in ((True, near_on), (False, near_off)):
+            c = f(jax.random.key(i), jnp.asarray(has)).candidates
+            acc.append(np.sum(np.linalg.norm(np.asarray(c.position) - focus, axis=1) < 0.015))
+    assert share < 0.2, share  # the focus region is a small part of the cloud
+    assert min(near_on) >= 6, near_on  # every focus draw lands near the target (NumPy distance)
+    assert np.mean(near_off) < 12 * share + 2, (near_off, share)  # without a focus: uniform over the cloud
+    with pytest.raises(ValueError, match="n_focus"):
+        perception.PerceptionConfig(n_candidates=8, n_focus=8)

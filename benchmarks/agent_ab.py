@@ -1,0 +1,129 @@
+"""Paired A/B of controller settings: the same cell, method and seeds under each variant of the DBPF config.
+
+    python benchmarks/agent_ab.py --variant base --variant perception.n_focus=16 --trials 100 --backend mjx
+
+A variant is `base` (the defaults) or comma-separated `path=value` overrides of loop.LoopConfig.agent
+(agent.DBPFConfig), e.g. `perception.n_focus=16,select.w_consistency=0.3`. Every variant runs the same seeds
+(the sweep config's trial seeds for the cell and method), so outcomes pair trial by trial; the JSON has each
+trial's outcome, each variant's success rate with its Wilson 95 % interval, and the discordant pairs against the
+first variant with an exact two-sided McNemar p-value. On MJX, setup_s (scene build and the chunk program's
+compile) is reported apart from run_s; on the CPU the controller compiles on its first tick, inside run_s.
+"""
+import argparse
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def apply_overrides(cfg, spec: str):
+    """cfg (a frozen dataclass) with `a.b=value,...` overrides; values are parsed as Python literals."""
+    import ast
+
+    if spec == "base":
+        return cfg
+    for item in spec.split(","):
+        path, _, raw = item.partition("=")
+        if not raw:
+            raise ValueError(f"--variant: allowed 'base' or 'path=value,...'; got {item!r}")
+        names = path.strip().split(".")
+        try:
+            value = ast.literal_eval(raw.strip())
+        except (ValueError, SyntaxError):
+            value = raw.strip()
+
+        def put(obj, names):
+            if not dataclasses.is_dataclass(obj) or names[0] not in {f.name for f in dataclasses.fields(obj)}:
+                raise ValueError(f"--variant: {path!r} names no field of {type(obj).__name__}")
+            if len(names) == 1:
+                return dataclasses.replace(obj, **{names[0]: value})
+            return dataclasses.replace(obj, **{names[0]: put(getattr(obj, names[0]), names[1:])})
+
+        cfg = put(cfg, names)
+    return cfg
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def mcnemar_p(b: int, c: int) -> float:
+    """Exact two-sided McNemar test on b, c discordant pairs."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="table1", help="sweep config (built-in name or TOML path)")
+    ap.add_argument("--cell", type=int, default=0, help="index of the cell in the config")
+    ap.add_argument("--method", default="dbpf")
+    ap.add_argument("--trials", type=int, default=16)
+    ap.add_argument("--variant", action="append", required=True, help="'base' or 'path=value,...' (repeat)")
+    ap.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
+    ap.add_argument("--quality", choices=("full", "fast"), default="full")
+    ap.add_argument("--out", default="benchmarks/results")
+    a = ap.parse_args()
+
+    import jax
+
+    from dbpf_jax import experiments, loop, loop_mjx
+    from dbpf_jax.paths import enable_compilation_cache
+
+    enable_compilation_cache()
+
+    cfg = experiments.load_config(experiments.builtin_configs().get(a.config, a.config))
+    if not 0 <= a.cell < len(cfg.cells):
+        raise SystemExit(f"--cell: allowed 0..{len(cfg.cells) - 1}; got {a.cell}")
+    cell = cfg.cells[a.cell]
+    seeds = [cfg.trial_seed(cell, a.method, i) for i in range(a.trials)]
+    base = loop.LoopConfig.quality(a.quality)
+    variants = [(v, dataclasses.replace(base, agent=apply_overrides(base.agent, v))) for v in a.variant]
+    out = dict(config=a.config, cell=cell.label(), method=a.method, trials=a.trials, backend=a.backend,
+               device=str(jax.devices()[0].device_kind), variants=[])
+    for name, lc in variants:
+        t0 = time.perf_counter()
+        ep = loop.Episodes(cell, a.backend, lc)
+        if a.backend == "mjx":
+            loop_mjx.fit_batch(ep, len(seeds))  # compiles the chunk program (persistent cache: the run reuses it)
+            t1 = time.perf_counter()
+            res, _ = loop_mjx.run_mjx(ep, a.method, seeds)
+        else:  # the CPU controller compiles on its first tick, inside run_s
+            t1 = time.perf_counter()
+            res, _ = loop.run_cpu(ep, a.method, seeds)
+        t2 = time.perf_counter()
+        ok = [bool(r.success) for r in res]
+        k = sum(ok)
+        row = dict(variant=name, success=k, rate=k / len(res), wilson95=wilson(k, len(res)),
+                   collisions=sum(bool(r.collision) for r in res),
+                   total_time_mean=float(np.mean([r.total_time for r in res if r.success])) if k else None,
+                   failures={f: sum(r.failure == f for r in res) for f in sorted({r.failure for r in res}) if f},
+                   setup_s=round(t1 - t0, 1), run_s=round(t2 - t1, 1), outcomes=ok)
+        if out["variants"]:
+            ref = out["variants"][0]["outcomes"]
+            b = sum(x and not y for x, y in zip(ref, ok))
+            c = sum(y and not x for x, y in zip(ref, ok))
+            row["vs_first"] = dict(first_only=b, this_only=c, mcnemar_p=mcnemar_p(b, c))
+        out["variants"].append(row)
+        print(json.dumps({k: v for k, v in row.items() if k != "outcomes"}), flush=True)
+    dest = Path(a.out)
+    dest.mkdir(parents=True, exist_ok=True)
+    path = dest / f"agent_ab_{a.config}_{a.backend}.json"
+    path.write_text(json.dumps(out, indent=1))
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
