@@ -1,0 +1,67 @@
+"""How far the tracked suction pose's axis is from the true surface normal, in the closed loop (C MuJoCo).
+
+    python benchmarks/normal_error.py --trials 24,25,0,7 [--method dbpf] [--config table1]
+
+Every 5th tick (a depth frame) of each episode in Track, a MuJoCo ray (mj_ray, which returns the hit geom's
+normal) is cast from 1 cm past the target pose along its approach axis; the angle between the axis and the hit
+surface's inward normal is the error the seal rule sees (EnvConfig.align_max_deg = 25 deg). Caveat: the Track
+target is the standoff pose shifted by the Kalman look-ahead r (about 8 mm at 8 cm/s), so on curved objects the
+ray meets the surface a little away from the chosen point.
+"""
+import argparse
+import json
+import math
+
+import numpy as np
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="table1")
+    ap.add_argument("--cell", type=int, default=0)
+    ap.add_argument("--method", default="dbpf")
+    ap.add_argument("--trials", default="0,1,2,3", help="comma-separated trial indices of the cell")
+    ap.add_argument("--out", default=None, help="write the per-frame errors as JSON here")
+    a = ap.parse_args()
+
+    import mujoco
+
+    from dbpf_jax import experiments, loop, task
+
+    cfg = experiments.load_config(experiments.builtin_configs().get(a.config, a.config))
+    cell = cfg.cells[a.cell]
+    trials = [int(x) for x in a.trials.split(",")]
+    ep = loop.Episodes(cell, "cpu", loop.LoopConfig.quality("full"))
+    m = ep.sc.model
+    obj_geoms = {int(g) for g in np.asarray(ep.env.ids["obj_geom"])}
+    rows = []
+
+    def on_tick(k, state, cmd, depth):
+        if k % ep.cfg.agent.depth_every:
+            return
+        modes, T = np.asarray(cmd.mode), np.asarray(cmd.T_target, np.float64)
+        for i, d in enumerate(state.datas):
+            if modes[i] != task.Mode.TRACK:
+                continue
+            z = T[i, :3, 2]
+            gid, nrm = np.zeros(1, np.int32), np.zeros(3)
+            dist = mujoco.mj_ray(m, d, T[i, :3, 3] + 0.01 * z, z, None, 1, -1, gid, nrm)
+            if 0 <= dist <= 0.2 and int(gid[0]) in obj_geoms:
+                rows.append(dict(trial=trials[i], tick=k, error_deg=math.degrees(math.acos(np.clip(-nrm @ z, -1, 1)))))
+
+    seeds = [cfg.trial_seed(cell, a.method, i) for i in trials]
+    res, _ = loop.run_cpu(ep, a.method, seeds, on_tick=on_tick)
+    e = np.array([r["error_deg"] for r in rows])
+    summary = dict(trials=trials, success=[bool(r.success) for r in res], frames=len(e),
+                   median_deg=float(np.median(e)), p90_deg=float(np.percentile(e, 90)), max_deg=float(e.max()),
+                   over_25deg=float(np.mean(e > 25)))
+    print(json.dumps(summary))
+    for t in trials:
+        print(t, [round(r["error_deg"], 1) for r in rows if r["trial"] == t])
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(dict(summary=summary, frames=rows), f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
