@@ -3,10 +3,10 @@
     python benchmarks/normal_error.py --trials 24,25,0,7 [--method dbpf] [--config table1]
 
 Every 5th tick (a depth frame) of each episode in Track, a MuJoCo ray (mj_ray, which returns the hit geom's
-normal) is cast from 1 cm past the target pose along its approach axis; the angle between the axis and the hit
-surface's inward normal is the error the seal rule sees (EnvConfig.align_max_deg = 25 deg). Caveat: the Track
-target is the standoff pose shifted by the Kalman look-ahead r (about 8 mm at 8 cm/s), so on curved objects the
-ray meets the surface a little away from the chosen point.
+normal) is cast along the target pose's approach axis from 1 cm past it, with the Kalman look-ahead taken back
+off (the Track target leads the bin by r = v_bin * lookahead, about 8 mm at 8 cm/s; here the bin's true velocity
+is used). The angle between the axis and the hit surface's inward normal is what the seal rule tests
+(EnvConfig.align_max_deg = 25 deg) when the cup lands at the chosen point. A centre ray does not see the rim.
 """
 import argparse
 import json
@@ -34,6 +34,8 @@ def main():
     ep = loop.Episodes(cell, "cpu", loop.LoopConfig.quality("full"))
     m = ep.sc.model
     obj_geoms = {int(g) for g in np.asarray(ep.env.ids["obj_geom"])}
+    bin_dof = np.asarray(ep.env.ids["bin_dof"])
+    lookahead = ep.cfg.agent.lookahead
     rows = []
 
     def on_tick(k, state, cmd, depth):
@@ -44,8 +46,9 @@ def main():
             if modes[i] != task.Mode.TRACK:
                 continue
             z = T[i, :3, 2]
+            r = np.append(d.qvel[bin_dof] * lookahead, 0.0)  # the bin's x, y slides
             gid, nrm = np.zeros(1, np.int32), np.zeros(3)
-            dist = mujoco.mj_ray(m, d, T[i, :3, 3] + 0.01 * z, z, None, 1, -1, gid, nrm)
+            dist = mujoco.mj_ray(m, d, T[i, :3, 3] - r + 0.01 * z, z, None, 1, -1, gid, nrm)
             if 0 <= dist <= 0.2 and int(gid[0]) in obj_geoms:
                 rows.append(dict(trial=trials[i], tick=k, error_deg=math.degrees(math.acos(np.clip(-nrm @ z, -1, 1)))))
 
