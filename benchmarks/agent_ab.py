@@ -10,6 +10,7 @@ first variant with an exact two-sided McNemar p-value. On MJX, setup_s (scene bu
 compile) is reported apart from run_s; on the CPU the controller compiles on its first tick, inside run_s.
 """
 import argparse
+import ast
 import dataclasses
 import json
 import math
@@ -21,8 +22,6 @@ import numpy as np
 
 def apply_overrides(cfg, spec: str):
     """cfg (a frozen dataclass) with `a.b=value,...` overrides; values are parsed as Python literals."""
-    import ast
-
     if spec == "base":
         return cfg
     for item in spec.split(","):

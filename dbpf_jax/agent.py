@@ -44,8 +44,8 @@ class DBPFConfig:
             bin is out of the collision cost (no-DO). The planner's margin eps_env would hold the cup short of them.
         A quarter of the depth frame's candidates are drawn near the tracked target (perception.n_focus), so the
         choice can stay on it: with uniform draws only, the target's object often had no candidate that passed
-        the filters, the choice jumped, and Alg. 1 answered Surpass (67 Surpass entries in 16 Table I episodes;
-        52 with the focus).
+        the filters, the choice jumped, and Alg. 1 answered Surpass (109 Surpass entries in 32 Table I episodes;
+        85 with the focus; the same success rate).
     """
 
     controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5))

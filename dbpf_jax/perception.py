@@ -507,7 +507,7 @@ def perceive(depth: jax.Array, T_world_camera: jax.Array, T_world_bin: jax.Array
         near = jnp.where(jnp.asarray(has_focus) & jnp.any(ok_flat & near), near, True)  # no focus: plain draws
         g_f = jnp.where(ok_flat & near, jax.random.gumbel(k_focus, (H * W,)), -jnp.inf)
         pick = jnp.concatenate([jax.lax.top_k(g_f, F)[1], pick])  # duplicates fall to the NMS below
-    c_ok = n_ok.reshape(-1)[pick]
+    c_ok = ok_flat[pick]
     c_pos, c_n = points[pick], normals.reshape(-1, 3)[pick]
     c_cent = centroid.reshape(-1, 3)[pick]
     seal, wrench = score_candidates(depth, intr, T_world_camera, c_pos, c_n, c_cent, cfg)
