@@ -54,7 +54,7 @@ def bench_mjx(impl: str, batches, ticks: int) -> list[dict]:
     rows = []
     for B in batches:
         def run(keys, cmd):
-            st = jax.vmap(lambda k: sim.reset(p, k))(keys)
+            st = jax.vmap(lambda k: sim.reset(p, k, B))(keys)
             step = jax.vmap(lambda s, c: sim.step(p, s, c))
             st = jax.lax.fori_loop(0, ticks, lambda _, s: step(s, cmd), st)
             return st.tick.metrics.unstable, st.data.qpos
@@ -105,6 +105,8 @@ def main(argv=None) -> int:
     ap.add_argument("--backends", default="mjx,cpu", help="comma list of mjx, cpu (default %(default)s)")
     ap.add_argument("--ticks", type=int, default=None, help="control ticks per timed run")
     ap.add_argument("--batches", default=None, help="comma list of batch sizes (overrides the defaults)")
+    ap.add_argument("--impls", default=None,
+                    help="comma list of MJX implementations, in order (default: jax, then warp if warp-lang imports)")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="C MuJoCo threads")
     args = ap.parse_args(argv)
     backends = args.backends.split(",")
@@ -116,13 +118,18 @@ def main(argv=None) -> int:
         mjx_batches = cpu_batches = [int(b) for b in args.batches.split(",")]
     rows = []
     if "mjx" in backends:
-        impls = ["jax"]
-        try:
-            import warp  # noqa: F401
+        if args.impls:
+            impls = args.impls.split(",")
+            if not set(impls) <= {"jax", "warp"}:
+                raise SystemExit(f"--impls: choose from jax, warp; got {args.impls!r}")
+        else:
+            impls = ["jax"]
+            try:
+                import warp  # noqa: F401
 
-            impls.append("warp")
-        except ImportError:
-            print("warp-lang not importable: MJX impl='warp' skipped", flush=True)
+                impls.append("warp")
+            except ImportError:
+                print("warp-lang not importable: MJX impl='warp' skipped", flush=True)
         for impl in impls:
             rows += bench_mjx(impl, mjx_batches, args.ticks or (50 if args.full else 2))
     if "cpu" in backends:

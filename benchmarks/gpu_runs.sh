@@ -11,6 +11,11 @@
 #   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes
 #   stability benchmarks/mjx_stability.py: physics-only blow-ups under physics variants, float32 and float64
 #   ab        benchmarks/agent_ab.py: paired A/B of controller settings on Table I's cell (AB_ARGS: the variants)
+#   warp      join and install warp-lang (MJX's Warp implementation) from the parts that earlier calls of this
+#             machine copied to /tmp/parts and this call's .carry*/ (../shared/device/split.sh); put it first
+#   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
+#
+# SWEEP_ARGS="--batch 300 --mjx-impl warp" runs a table's episodes on MuJoCo Warp.
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl; ../shared/device/wheels.sh),
 # .gpu (panda_description from example-robot-data, and results/*.sqlite of an earlier, interrupted call: the
@@ -37,6 +42,16 @@ sweep() {  # name db-stem [extra sweep args]
 
 for stage in "$@"; do
   case $stage in
+    warp)
+      mkdir -p /tmp/parts
+      for d in .carry*; do [ -d "$d" ] && cp "$d"/* /tmp/parts/; done
+      name=$(cat /tmp/parts/name) && cat /tmp/parts/part-* > "/tmp/$name" \
+        && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "/tmp/$name" \
+        && python3 -c "import warp; print('warp', warp.__version__)" | tee "$OUT/warp.txt" || echo "warp install failed" ;;
+    physics)
+      python3 benchmarks/env_throughput.py --backends mjx --batches "${PHYSICS_BATCHES:-1024,4096}" \
+        ${PHYSICS_IMPLS:+--impls $PHYSICS_IMPLS} --out "$OUT" 2>&1 \
+        | grep -v -i -E "^warp |^module |^   " | tail -20 ;;
     table1)
       sweep table1 table1_gpu ${SWEEP_ARGS:-} ;;
     table2)

@@ -32,7 +32,7 @@ from dbpf_jax.loop_mjx import _camera_pose, _kinematics  # noqa: E402
 def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
     p, cfg = ep.env.params, ep.cfg.agent
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(B)])
-    es = jax.jit(jax.vmap(lambda k: sim.reset(p, k)))(keys)
+    es = jax.jit(jax.vmap(lambda k: sim.reset(p, k, len(keys))))(keys)
     q = jax.vmap(lambda s: sim.observe(p, s)["q"])(es).astype(jnp.float32)
     astate = jax.jit(jax.vmap(ep.init))(q, keys)
     cmd = sim.Command(q=q, qd=jnp.zeros_like(q), vacuum=jnp.zeros(B, bool))

@@ -37,6 +37,11 @@ class LoopConfig:
     max_time: float = MAX_TIME
     n_layouts: int = 8
     chunk_ticks: int = 50  # MJX: ticks per jitted scan call (the host checks for early exit between calls)
+    mjx_impl: str = "jax"  # MJX back end: MJX's JAX implementation, or "warp" (MuJoCo Warp; PyPI warp-lang)
+
+    def __post_init__(self):
+        if self.mjx_impl not in ("jax", "warp"):
+            raise ValueError(f"LoopConfig.mjx_impl: allowed 'jax', 'warp'; got {self.mjx_impl!r}")
 
     @staticmethod
     def quality(name: str) -> "LoopConfig":
@@ -92,7 +97,7 @@ class Episodes:
         Tb = self.info["T_world_base"]
         self.panda = robot.load_panda(self.sc.scenario.tool, tuple(Tb[:3, 3]), _base_yaw(Tb))
         if backend == "mjx":
-            self.env = sim.MjxEnv(self.sc, cfg.env)
+            self.env = sim.MjxEnv(self.sc, cfg.env, impl=cfg.mjx_impl)
         else:
             from dbpf_jax.sim_cpu import CpuEnv
 
@@ -261,14 +266,16 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
 # ----------------------------------------------------------------------------------------- batch runner
 
 
-def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None = None, quality: str = "full"):
-    """A `sweep.BatchRunner` for `cfg`, and the back end, device name and batch size it uses."""
+def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None = None, quality: str = "full",
+                      mjx_impl: str = "jax"):
+    """A `sweep.BatchRunner` for `cfg`, and the back end, device name and batch size it uses (mjx_impl: MJX's
+    "jax" or "warp" implementation)."""
     platform = jax.default_backend()
     if backend == "auto":
         backend = "mjx" if platform == "gpu" else "cpu"
     if backend not in ("mjx", "cpu"):
         raise ValueError(f"backend: allowed 'auto', 'mjx', 'cpu'; got {backend!r}")
-    lc = LoopConfig.quality(quality)
+    lc = dataclasses.replace(LoopConfig.quality(quality), mjx_impl=mjx_impl)
     device = f"{platform}:{jax.devices()[0].device_kind}"
     if batch is None:
         batch = 8 if backend == "cpu" else 1024

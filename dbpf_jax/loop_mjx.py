@@ -43,7 +43,20 @@ def _kinematics(mx, d):
     """Positions of geoms and cameras at the current qpos (mjx.step leaves them one substep behind)."""
     from mujoco import mjx
 
-    return mjx.camlight(mx, mjx.kinematics(mx, d))
+    d = mjx.kinematics(mx, d)
+    if mx.impl != mjx.Impl.WARP:
+        return mjx.camlight(mx, d)
+    return _fixed_cameras(mx, d)
+
+
+def _fixed_cameras(mx, d):
+    """cam_xpos, cam_xmat of cameras fixed to their bodies (the scene's cameras) from the body poses: what
+    mjx.camlight computes, which MJX's Warp implementation does not provide."""
+    b = np.asarray(mx.cam_bodyid)
+    R_cam = jax.vmap(sim._quat_to_mat)(jnp.asarray(mx.cam_quat, d.xmat.dtype))  # (ncam, 3, 3)
+    xmat = d.xmat[b].reshape(-1, 3, 3)
+    pos = d.xpos[b] + jnp.einsum("cij,cj->ci", xmat, jnp.asarray(mx.cam_pos, d.xpos.dtype))
+    return d.replace(cam_xpos=pos, cam_xmat=(xmat @ R_cam).reshape(d.cam_xmat.shape))
 
 
 def _tick_tables(ep: Episodes) -> tuple[np.ndarray, np.ndarray]:
@@ -70,10 +83,10 @@ def _make_fns(ep: Episodes, record: bool):
     def with_dyn(dyn):
         return p0.replace(motion=dyn[0], speed=dyn[1])
 
-    def init_one(key, dyn):
+    def init_one(key, dyn, n_worlds):
         p = with_dyn(dyn)
         k_env, k_ctrl, k_sens = jax.random.split(key, 3)
-        es = sim.reset(p, k_env)
+        es = sim.reset(p, k_env, n_worlds)
         q = sim.observe(p, es)["q"]
         return dict(env=es, agent=ep.init(jnp.asarray(q, jnp.float32), k_ctrl), marker_state=sensors.marker_init(),
                     marker=jnp.zeros(3, jnp.float32), k_sens=k_sens, mode_max=jnp.asarray(0, jnp.int32))
@@ -138,7 +151,10 @@ def _make_fns(ep: Episodes, record: bool):
 
         return jax.lax.scan(body, carry, None, length=chunk_ticks)
 
-    return jax.jit(jax.vmap(init_one)), jax.jit(chunk, donate_argnums=0)
+    def init(keys, dyn):
+        return jax.vmap(lambda k, d: init_one(k, d, keys.shape[0]))(keys, dyn)
+
+    return jax.jit(init), jax.jit(chunk, donate_argnums=0)
 
 
 def _fns(ep: Episodes, record: bool):

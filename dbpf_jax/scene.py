@@ -535,6 +535,7 @@ def _ids(m) -> dict:
         obj_qpos=np.array([m.jnt_qposadr[m.joint(f"obj{i}").id] for i in range(n_obj)]),
         obj_dof=np.array([m.jnt_dofadr[m.joint(f"obj{i}").id] for i in range(n_obj)]),
         obj_body=np.array([b(f"obj{i}") for i in range(n_obj)]), obj_geom=np.array([g(f"obj{i}") for i in range(n_obj)]),
+        obj_type=np.array([int(m.geom_type[g(f"obj{i}")]) for i in range(n_obj)]),
         cup_geom=g("cup"), cup_body=b("cup"), bin_body=b("bin"), tool_site=m.site("tool").id,
         robot_geoms=np.array([g(f"{n}_c") for n in robot.ARM_LINKS[1:8]] + [g("camera_c"), g("tool_c"), g("cup")]),
         env_geoms=np.array([g(f"bin_{k}") for k in range(5)] + [g(n) for n in STATIC_BOXES]),

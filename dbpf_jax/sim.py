@@ -112,6 +112,9 @@ class Params:
     bin_start: jax.Array  # (2,) x, y of the bin frame at zero joint displacement
     rim_z: jax.Array  # () world z of the bin rim
     obj_radius: jax.Array  # (n_obj,) bounding radius of each object
+    obj_size: jax.Array  # (n_obj, 3) MuJoCo geom size of each object (box half sizes; capsule r, half length;
+    #   sphere r)
+    cup_radius: jax.Array  # () radius of the cup sphere
     box_c: jax.Array  # (S, 3) static obstacle centres
     box_h: jax.Array  # (S, 3)
     box_R: jax.Array  # (S, 3, 3)
@@ -123,6 +126,15 @@ class Params:
     cfg: EnvConfig = flax.struct.field(pytree_node=False)
     substeps: int = flax.struct.field(pytree_node=False, default=5)
     dt: float = flax.struct.field(pytree_node=False, default=0.004)
+    # MJX impl="warp" only: the MjModel that mjx.make_data allocates from
+    host_model: object = flax.struct.field(pytree_node=False, default=None)
+
+
+WARP_NCON = 128  # MJX impl="warp": contacts allocated per world (C MuJoCo: at most 31 in a settled 11-object pile)
+WARP_NJ = 640  # MJX impl="warp": constraint rows allocated per world (C MuJoCo: at most 124 in the same pile)
+# mujoco_warp OverflowType bits that mean a buffer was too small (NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD,
+# NVMAX, EPA_HORIZON); the solver's iteration-limit bits are not errors
+WARP_CAPACITY_OVERFLOW = (1 << 0) | (1 << 1) | (1 << 2) | (1 << 3) | (1 << 4) | (1 << 7) | (1 << 8)
 
 
 def _static_ids(ids: dict) -> dict:
@@ -135,19 +147,29 @@ def motion_arrays(motion: str, speed) -> tuple[jax.Array, jax.Array]:
     return jnp.int32(MOTION_CODE[motion]), jnp.asarray([lo, hi], jnp.float32)
 
 
-def mjx_model(sc: scene.Scene, impl: str = "jax"):
-    """The scene's model on MJX, with MJX's own solver iterations (PhysicsConfig.mjx_iterations, _ls_iterations).
+def mjx_host_model(sc: scene.Scene):
+    """A copy of the scene's MjModel with MJX's own solver iterations (PhysicsConfig.mjx_iterations,
+    _ls_iterations).
 
     MJX's float32 Newton solver does not converge in C MuJoCo's 4 iterations / 6 line-search steps for the
     11-object pile: 4.5 % of the episodes blew up within 3 s with the arm at rest (0 of the same 92 episodes on C
     MuJoCo), and 0 of 2,048 with 12 / 12 (benchmarks/mjx_stability.py, benchmarks/README.md).
     """
-    from mujoco import mjx
-
     ph = sc.scenario.physics
     m = copy.deepcopy(sc.model)
     m.opt.iterations, m.opt.ls_iterations = ph.mjx_iterations, ph.mjx_ls_iterations
-    return mjx.put_model(m, impl=impl)
+    return m
+
+
+def mjx_model(sc: scene.Scene, impl: str = "jax"):
+    """The scene's model on MJX (`impl` "jax" or "warp"), with MJX's solver iterations (mjx_host_model)."""
+    from mujoco import mjx
+
+    return mjx.put_model(mjx_host_model(sc), impl=impl)
+
+
+def is_warp(p: Params) -> bool:
+    return p.host_model is not None
 
 
 def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Params:
@@ -162,6 +184,7 @@ def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Param
         motion=motion, speed=speed,
         bin_start=f(info["bin_start"][:2]), rim_z=f(scene.BIN_Z + s.bin_size[2]),
         obj_radius=f([np.linalg.norm(o["half"]) for o in sc.objects]),
+        obj_size=f(sc.model.geom_size[sc.ids["obj_geom"]]), cup_radius=f(sc.model.geom_size[sc.ids["cup_geom"], 0]),
         box_c=f(info["static_centres"]), box_h=f(info["static_half"]), box_R=f(info["static_rot"]),
         kp=f(ph.kp), kv=f(ph.kv), q_min=f(urdf["q_min"]), q_max=f(urdf["q_max"]),
         ids=_static_ids(sc.ids), cfg=cfg, substeps=ph.substeps, dt=ph.dt)
@@ -174,6 +197,45 @@ def box_sdf(p: jax.Array, c: jax.Array, R: jax.Array, h: jax.Array) -> jax.Array
     """Signed distance of points p (..., 3) to a box (centre c (3,), rotation R (3, 3), half sizes h (3,))."""
     q = jnp.abs((p - c) @ R) - h
     return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+
+
+def cup_contact(p: Params, geom_xpos: jax.Array, geom_xmat: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Signed distance (n_obj,) between the cup sphere and each object, and the unit normal (n_obj, 3) from the
+    cup into the object, in closed form from the geom poses (G, 3), (G, 3, 3).
+
+    The cup is a sphere and every object a box, capsule or sphere, so the distance and normal are exact: what
+    C MuJoCo's sphere-box, sphere-capsule and sphere-sphere collision functions give for a contact (checked in
+    tests/test_sim.py), but defined at any distance, and the same on every physics back end -- MJX's JAX and
+    Warp implementations store contacts differently (Warp: one buffer for all worlds), C MuJoCo reports none
+    beyond the margin.
+    """
+    import mujoco
+
+    ids = p.ids
+    og = np.asarray(ids["obj_geom"])
+    c = geom_xpos[ids["cup_geom"]]
+    o, R, size = geom_xpos[og], geom_xmat[og].reshape(-1, 3, 3), p.obj_size
+    q = jnp.einsum("nji,nj->ni", R, c - o)  # cup centre in each object's frame
+    # box: nearest point of the box; a centre inside the box leaves through the nearest face
+    clip = jnp.clip(q, -size, size)
+    out = jnp.linalg.norm(q - clip, axis=-1)
+    face = jnp.argmax(jnp.abs(q) - size, axis=-1)
+    depth = jnp.max(jnp.abs(q) - size, axis=-1)
+    inside = out <= 1e-9
+    n_in = -jnp.sign(jnp.take_along_axis(q, face[:, None], -1)) * jax.nn.one_hot(face, 3, dtype=q.dtype)
+    n_box = jnp.where(inside[:, None], n_in, (clip - q) / jnp.maximum(out, 1e-12)[:, None])
+    d_box = jnp.where(inside, depth, out)
+    # capsule: nearest point of the segment along the geom's z; sphere: the centre
+    seg = jnp.zeros_like(q).at[:, 2].set(jnp.clip(q[:, 2], -size[:, 1], size[:, 1]))
+    is_cap = np.asarray(ids["obj_type"]) == int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+    centre = jnp.where(is_cap[:, None], seg, jnp.zeros_like(q))
+    v = centre - q
+    r_v = jnp.linalg.norm(v, axis=-1)
+    n_round = v / jnp.maximum(r_v, 1e-12)[:, None]
+    is_box = np.asarray(ids["obj_type"]) == int(mujoco.mjtGeom.mjGEOM_BOX)
+    dist = jnp.where(is_box, d_box, r_v - size[:, 0]) - p.cup_radius
+    n_local = jnp.where(is_box[:, None], n_box, n_round)
+    return dist, jnp.einsum("nij,nj->ni", R, n_local)
 
 
 def capsule_box_distance(a, b, r, c, R, h, iters: int = 24) -> jax.Array:
@@ -248,8 +310,6 @@ class Physics:
     geom_xmat: jax.Array  # (G, 3, 3)
     xpos: jax.Array  # (nbody, 3)
     xquat: jax.Array  # (nbody, 4)
-    cup_dist: jax.Array  # (n_obj,) cup-object distance, inf without a contact
-    cup_normal: jax.Array  # (n_obj, 3) contact normal from the cup into the object
     force: jax.Array  # (3,) cup force sensor (site frame)
 
 
@@ -324,11 +384,12 @@ def post_tick(p: Params, tick: Tick, ph: Physics, vacuum: jax.Array, unstable: j
     R_cup = _quat_to_mat(ph.xquat[cup])
     rel = ph.xpos[ob] - p_tool  # (n, 3)
     speed = jnp.linalg.norm(rel - tick.rel_prev, axis=-1) / dt_ctrl
-    aligned = ph.cup_normal @ R_cup[:, 2] >= math.cos(math.radians(cfg.align_max_deg))
-    ok = (ph.cup_dist < cfg.seal_dist) & aligned & (speed < cfg.rel_speed_max)
-    k = jnp.argmin(jnp.where(ok, ph.cup_dist, jnp.inf)).astype(jnp.int32)
+    cup_dist, cup_normal = cup_contact(p, ph.geom_xpos, ph.geom_xmat)
+    aligned = cup_normal @ R_cup[:, 2] >= math.cos(math.radians(cfg.align_max_deg))
+    ok = (cup_dist < cfg.seal_dist) & aligned & (speed < cfg.rel_speed_max)
+    k = jnp.argmin(jnp.where(ok, cup_dist, jnp.inf)).astype(jnp.int32)
     attach = vacuum & (tick.attached < 0) & jnp.any(ok) & ~unstable
-    relpos = R_cup.T @ (rel[k] + ph.cup_normal[k] * jnp.maximum(-ph.cup_dist[k], 0.0))  # hold without the dent
+    relpos = R_cup.T @ (rel[k] + cup_normal[k] * jnp.maximum(-cup_dist[k], 0.0))  # hold without the dent
     relquat = _quat_mul(_quat_conj(ph.xquat[cup]), ph.xquat[ob[k]])
     row = tick.eq_data[k].at[0:3].set(0.0).at[3:6].set(relpos).at[6:10].set(relquat)
     eq_data = jnp.where(attach, tick.eq_data.at[k].set(row), tick.eq_data)
@@ -376,19 +437,9 @@ class EnvState:
 
 
 def _physics_mjx(p: Params, d) -> Physics:
-    ids = p.ids
-    con = d._impl.contact
-    cup, og = ids["cup_geom"], jnp.asarray(ids["obj_geom"])
-    g0, g1 = con.geom[:, 0], con.geom[:, 1]
-    pair = ((g0[None] == cup) & (g1[None] == og[:, None])) | ((g1[None] == cup) & (g0[None] == og[:, None]))
-    dist = jnp.where(pair, con.dist[None], jnp.inf)  # (n, ncon)
-    j = jnp.argmin(dist, axis=1)
-    sign = jnp.where(g0[j] == cup, 1.0, -1.0)
-    normal = con.frame[j, 0, :] * sign[:, None]
-    a = ids["force_adr"]
+    a = p.ids["force_adr"]
     return Physics(time=d.time, qpos=d.qpos, qvel=d.qvel, geom_xpos=d.geom_xpos, geom_xmat=d.geom_xmat,
-                   xpos=d.xpos, xquat=d.xquat, cup_dist=jnp.min(dist, axis=1), cup_normal=normal,
-                   force=d.sensordata[a:a + 3])
+                   xpos=d.xpos, xquat=d.xquat, force=d.sensordata[a:a + 3])
 
 
 def initial_qpos(p: Params, key: jax.Array):
@@ -404,13 +455,20 @@ def initial_qpos(p: Params, key: jax.Array):
     return qpos, x0, k_plan
 
 
-def reset(p: Params, key: jax.Array) -> EnvState:
-    """A fresh episode: a random settled layout, the bin at its start, the arm at robot.Q_HOME."""
+def reset(p: Params, key: jax.Array, n_worlds: int = 1) -> EnvState:
+    """A fresh episode: a random settled layout, the bin at its start, the arm at robot.Q_HOME.
+
+    n_worlds: the number of episodes the caller vmaps this over. MJX's Warp implementation keeps one contact
+    buffer for all of them, allocated here (WARP_NCON a world); the JAX implementation ignores it.
+    """
     from mujoco import mjx
 
     ids = p.ids
     qpos, x0, k_plan = initial_qpos(p, key)
-    d = mjx.make_data(p.mx)
+    if is_warp(p):
+        d = mjx.make_data(p.host_model, impl="warp", naconmax=WARP_NCON * n_worlds, njmax=WARP_NJ)
+    else:
+        d = mjx.make_data(p.mx)
     d = d.replace(qpos=qpos, ctrl=d.ctrl.at[:7].set(p.kp * jnp.asarray(robot.Q_HOME)))
     d = mjx.forward(p.mx, d)
     tick = init_tick(p, k_plan, x0)
@@ -435,8 +493,10 @@ def step(p: Params, state: EnvState, cmd: Command) -> EnvState:
     mx = p.mx.replace(eq_data=jnp.asarray(p.mx.eq_data).at[welds].set(tick.eq_data))
     d = jax.lax.fori_loop(0, p.substeps, lambda _, d: mjx.step(mx, d), d)
     bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)) & (jnp.max(jnp.abs(d.qvel)) < 1e3))
+    if is_warp(p):  # a world that ran out of contact or constraint room dropped some: its physics is wrong
+        bad = bad | jnp.any((d._impl.overflow & WARP_CAPACITY_OVERFLOW) != 0)
     bad = bad | tick.metrics.unstable
-    d = jax.tree_util.tree_map(lambda new, old: jnp.where(bad, old, new), d, d0)
+    d = d.where(bad, d0)  # (Warp: only the per-world fields; its contact buffer is shared by all worlds)
     tick = post_tick(p, tick, _physics_mjx(p, d), jnp.asarray(cmd.vacuum, bool), bad)
     return EnvState(data=d, tick=tick, vacuum=jnp.asarray(cmd.vacuum, bool))
 
@@ -461,8 +521,13 @@ class MjxEnv:
     def __init__(self, sc: scene.Scene, cfg: EnvConfig = EnvConfig(), impl: str = "jax"):
         from mujoco import mjx
 
+        if impl not in ("jax", "warp"):
+            raise ValueError(f"impl: allowed 'jax', 'warp'; got {impl!r}")
         self.scene = sc
-        self.params = make_params(sc, cfg, mjx_model(sc, impl))
+        m = mjx_host_model(sc)
+        self.params = make_params(sc, cfg, mjx.put_model(m, impl=impl))
+        if impl == "warp":
+            self.params = self.params.replace(host_model=m)
 
     def reset(self, key):
         return reset(self.params, key)
@@ -599,14 +664,14 @@ def scripted_pick(env, keys, n_ticks: int = 200, target: int = 0, hover: float =
     return state
 
 
-def replay(p: Params, key: jax.Array, commands: Command) -> tuple[EnvState, jax.Array]:
+def replay(p: Params, key: jax.Array, commands: Command, n_worlds: int = 1) -> tuple[EnvState, jax.Array]:
     """reset(key) then the commands (leading axis T) open loop; returns the final state and the arm q (T, 7)
     after every tick. One jittable program (tests, back-end comparisons)."""
     def body(st, cmd):
         st = step(p, st, cmd)
         return st, st.data.qpos[np.array(p.ids["arm_qpos"])]
 
-    return jax.lax.scan(body, reset(p, key), commands)
+    return jax.lax.scan(body, reset(p, key, n_worlds), commands)
 
 
 def render_state(env, state, i: int = 0, camera: str = "env", renderer=None, width=None, height=None):

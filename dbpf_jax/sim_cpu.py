@@ -72,24 +72,10 @@ class CpuEnv:
 
     # -- physics
     def _physics(self, d: mujoco.MjData) -> dict:
-        ids = self.ids
-        og = ids["obj_geom"]
-        n = len(og)
-        dist = np.full(n, np.inf)
-        normal = np.zeros((n, 3))
-        if d.ncon:
-            g = d.contact.geom[: d.ncon]
-            for c in np.nonzero((g == ids["cup_geom"]).any(1))[0]:
-                other = g[c, 1] if g[c, 0] == ids["cup_geom"] else g[c, 0]
-                k = np.nonzero(og == other)[0]
-                if len(k) and d.contact.dist[c] < dist[k[0]]:
-                    dist[k[0]] = d.contact.dist[c]
-                    sign = 1.0 if g[c, 0] == ids["cup_geom"] else -1.0
-                    normal[k[0]] = sign * d.contact.frame[c, :3]
-        a = ids["force_adr"]
+        a = self.ids["force_adr"]
         return dict(time=d.time, qpos=d.qpos.copy(), qvel=d.qvel.copy(), geom_xpos=d.geom_xpos.copy(),
                     geom_xmat=d.geom_xmat.reshape(-1, 3, 3).copy(), xpos=d.xpos.copy(), xquat=d.xquat.copy(),
-                    cup_dist=dist, cup_normal=normal, force=d.sensordata[a:a + 3].copy())
+                    force=d.sensordata[a:a + 3].copy())
 
     def _batch_physics(self, datas) -> Physics:
         rows = [self._physics(d) for d in datas]

@@ -43,6 +43,46 @@ def test_capsule_box_distance_matches_dense_sampling():
             assert got[i, j] == pytest.approx(sdf.min() - r[i], abs=2e-4)
 
 
+def test_cup_contact_matches_c_mujoco_contacts():
+    """The closed-form cup-object distance and normal against C MuJoCo's contacts (sphere-box, sphere-capsule,
+    sphere-sphere), with the cup's margin widened so MuJoCo also reports pairs 0-5 mm apart."""
+    import mujoco
+
+    sc = scene.build_scene(scene.Scenario(n_objects=3, n_layouts=1))  # one box, one capsule, one sphere
+    p = sim.make_params(sc)
+    m = sc.model
+    ids = sc.ids
+    types = {int(t) for t in m.geom_type[ids["obj_geom"]]}
+    assert types == {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE),
+                     int(mujoco.mjtGeom.mjGEOM_SPHERE)}
+    margin = 0.006
+    m.geom_margin[ids["cup_geom"]] = margin
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    cup = d.geom_xpos[ids["cup_geom"]].copy()
+    rng = np.random.default_rng(3)
+    f = jax.jit(lambda xp, xm: sim.cup_contact(p, xp, xm))
+    checked = dict.fromkeys(types, 0)
+    for trial in range(300):
+        k = trial % len(ids["obj_qpos"])  # one object a trial near the cup, the others parked far away
+        d.qpos[:] = m.qpos0
+        for j, adr in enumerate(ids["obj_qpos"]):
+            u, quat = rng.normal(size=3), rng.normal(size=4)
+            pos = cup + u / np.linalg.norm(u) * rng.uniform(0.0, 0.09) if j == k else [5.0 + j, 5.0, 5.0]
+            d.qpos[adr:adr + 7] = np.concatenate([pos, quat / np.linalg.norm(quat)])
+        mujoco.mj_forward(m, d)
+        dist, normal = (np.asarray(x) for x in f(d.geom_xpos.astype(np.float32), d.geom_xmat.astype(np.float32)))
+        cons = [c for c in range(d.ncon) if set(d.contact.geom[c]) == {ids["cup_geom"], ids["obj_geom"][k]}]
+        if not cons:  # MuJoCo reports the pair within the margin: none means farther
+            assert dist[k] > margin - 2e-5
+        for c in cons:
+            sign = 1.0 if d.contact.geom[c][0] == ids["cup_geom"] else -1.0
+            assert dist[k] == pytest.approx(d.contact.dist[c], abs=2e-5)
+            np.testing.assert_allclose(normal[k], sign * d.contact.frame[c, :3], atol=2e-3)
+            checked[int(m.geom_type[ids["obj_geom"][k]])] += 1
+    assert min(checked.values()) >= 10, checked
+
+
 def _params(motion, speed):
     return sim.make_params(scene.build_scene(scene.Scenario(n_objects=1, motion=motion, speed=speed, n_layouts=1)))
 
@@ -174,3 +214,27 @@ def test_scripted_pick_same_outcome_on_mjx(cpu_pick):
     m, mc = st.tick.metrics, st_cpu.tick.metrics
     assert bool(m.success) and int(m.picked) == int(mc.picked[0]) and not bool(m.collision)
     assert float(m.t_lift) == pytest.approx(float(mc.t_lift[0]), abs=0.1)
+
+
+def test_fixed_camera_poses_match_c_mujoco():
+    """loop_mjx._fixed_cameras (the camera poses on MJX's Warp implementation, which has no camlight) against
+    C MuJoCo's mj_camlight at random arm configurations."""
+    import mujoco
+    from mujoco import mjx
+
+    from dbpf_jax.loop_mjx import _fixed_cameras
+
+    sc = scene.build_scene(PICK)
+    m = sc.model
+    mx = mjx.put_model(m)
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    f = jax.jit(lambda qpos: _fixed_cameras(mx, mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=qpos))))
+    for _ in range(3):
+        d.qpos[:] = m.qpos0
+        d.qpos[sc.ids["arm_qpos"]] = robot.Q_HOME + rng.uniform(-0.5, 0.5, 7)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        dx = f(jnp.asarray(d.qpos, jnp.float32))
+        np.testing.assert_allclose(np.asarray(dx.cam_xpos), d.cam_xpos, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(dx.cam_xmat).reshape(-1, 9), d.cam_xmat, atol=1e-5)

@@ -15,6 +15,8 @@ def add_arguments(p):
     p.add_argument("--batch", type=int, default=None, help="episodes a batch (default: fit the device memory)")
     p.add_argument("--quality", choices=("full", "fast"), default="full",
                    help="controller preset: the paper's settings, or a small one (low resolution, small K) for tests")
+    p.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax",
+                   help="MJX back end: MJX's JAX implementation or MuJoCo Warp (needs warp-lang; CUDA GPU or CPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -37,7 +39,9 @@ def main(args) -> int:
     from dbpf_jax.loop import make_batch_runner
 
     runner, backend, device, batch = make_batch_runner(cfg, backend=args.backend, batch=args.batch,
-                                                       quality=args.quality)
+                                                       quality=args.quality, mjx_impl=args.mjx_impl)
+    if backend == "mjx" and args.mjx_impl == "warp":
+        backend = "mjx-warp"
     from dbpf_jax.sweep import run_sweep
 
     out = run_sweep(cfg, args.db, runner, batch=batch, backend=backend, device=device,
