@@ -49,7 +49,7 @@ for stage in "$@"; do
         && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "/tmp/$name" \
         && python3 -c "import warp; print('warp', warp.__version__)" | tee "$OUT/warp.txt" || echo "warp install failed" ;;
     physics)
-      python3 benchmarks/env_throughput.py --backends mjx --batches "${PHYSICS_BATCHES:-1024,4096}" \
+      python3 benchmarks/env_throughput.py --backends mjx --batches "${PHYSICS_BATCHES:-1024,4096}" --ticks "${PHYSICS_TICKS:-50}" \
         ${PHYSICS_IMPLS:+--impls $PHYSICS_IMPLS} --out "$OUT" 2>&1 \
         | grep -v -i -E "^warp |^module |^   " | tail -20 ;;
     table1)
