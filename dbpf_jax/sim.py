@@ -489,10 +489,12 @@ def step(p: Params, state: EnvState, cmd: Command) -> EnvState:
     v_bin = bin_velocity(p, tick, d0.time, bin_xy)
     welds = np.array(ids["weld"])
     eq_active = jnp.zeros_like(d0.eq_active).at[welds].set(jnp.arange(len(welds)) == tick.attached)
-    d = d0.replace(ctrl=jnp.concatenate([arm_ctrl(p, cmd), v_bin]), eq_active=eq_active)
+    ctrl = jnp.concatenate([arm_ctrl(p, cmd), v_bin])
+    d = d0.replace(ctrl=ctrl, eq_active=eq_active)
     mx = p.mx.replace(eq_data=jnp.asarray(p.mx.eq_data).at[welds].set(tick.eq_data))
     d = jax.lax.fori_loop(0, p.substeps, lambda _, d: mjx.step(mx, d), d)
     bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)) & (jnp.max(jnp.abs(d.qvel)) < 1e3))
+    bad = bad | ~jnp.all(jnp.isfinite(ctrl))  # Warp clamps a NaN control to its range: never run it (C: BADCTRL)
     if is_warp(p):  # a world that ran out of contact or constraint room dropped some: its physics is wrong
         bad = bad | jnp.any((d._impl.overflow & WARP_CAPACITY_OVERFLOW) != 0)
     bad = bad | tick.metrics.unstable

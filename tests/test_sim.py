@@ -238,3 +238,20 @@ def test_fixed_camera_poses_match_c_mujoco():
         dx = f(jnp.asarray(d.qpos, jnp.float32))
         np.testing.assert_allclose(np.asarray(dx.cam_xpos), d.cam_xpos, atol=1e-5)
         np.testing.assert_allclose(np.asarray(dx.cam_xmat).reshape(-1, 9), d.cam_xmat, atol=1e-5)
+
+
+def test_scripted_pick_same_outcome_on_mjx_warp(cpu_pick):
+    """MJX's Warp implementation (warp-lang, here on the CPU) replays the C MuJoCo pick: same object picked, lift
+    time within 0.1 s; a second episode gets a NaN target at tick 2 and is masked and frozen, not propagated."""
+    pytest.importorskip("warp", reason="warp-lang is not installed (pip install -e '.[test]' installs it)")
+    st_cpu, cmds, _ = cpu_pick
+    env = sim.make_env(PICK, "mjx", impl="warp")
+    C = jax.tree_util.tree_map(lambda *x: jnp.stack(x, 1), *cmds)  # (B, T, ...)
+    C = C.replace(q=C.q.at[1, 2].set(jnp.nan))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    st, q = jax.jit(jax.vmap(lambda k, c: sim.replay(env.params, k, c, n_worlds=2)))(keys, C)
+    m, mc = st.tick.metrics, st_cpu.tick.metrics
+    assert bool(m.success[0]) and int(m.picked[0]) == int(mc.picked[0]) and not bool(m.collision[0])
+    assert float(m.t_lift[0]) == pytest.approx(float(mc.t_lift[0]), abs=0.1)
+    assert list(np.asarray(m.unstable)) == [False, True] and not bool(m.success[1])
+    np.testing.assert_allclose(np.asarray(q[1, -1]), np.asarray(q[1, 1]))  # frozen after the blow-up
