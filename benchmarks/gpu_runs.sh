@@ -12,7 +12,9 @@
 #   stability benchmarks/mjx_stability.py: physics-only blow-ups under physics variants, float32 and float64
 #   ab        benchmarks/agent_ab.py: paired A/B of controller settings on Table I's cell (AB_ARGS: the variants)
 #   warp      join and install warp-lang (MJX's Warp implementation) from the parts that earlier calls of this
-#             machine copied to /tmp/parts and this call's .carry*/ (../shared/device/split.sh); put it first
+#             machine copied to /tmp/parts and this call's .carry*/; put it first. The parts are either a wheel
+#             split by ../shared/device/split.sh (3 calls) or benchmarks/warp_carry.sh's xz tarball of the wheel
+#             without warp-clang.so, Warp's CPU compiler, which a CUDA device never loads (2 calls)
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #
 # SWEEP_ARGS="--batch 300 --mjx-impl warp" runs a table's episodes on MuJoCo Warp.
@@ -46,7 +48,10 @@ for stage in "$@"; do
       mkdir -p /tmp/parts
       for d in .carry*; do [ -d "$d" ] && cp "$d"/* /tmp/parts/; done
       name=$(cat /tmp/parts/name) && cat /tmp/parts/part-* > "/tmp/$name" \
-        && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "/tmp/$name" \
+        && case $name in
+             *.tar.xz) tar -C /tmp/site -xJf "/tmp/$name" ;;  # a wheel's files repacked without warp-clang.so
+             *) python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "/tmp/$name" ;;
+           esac \
         && python3 -c "import warp; print('warp', warp.__version__)" | tee "$OUT/warp.txt" || echo "warp install failed" ;;
     physics)
       python3 benchmarks/env_throughput.py --backends mjx --batches "${PHYSICS_BATCHES:-1024,4096}" --ticks "${PHYSICS_TICKS:-50}" \
