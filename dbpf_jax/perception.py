@@ -13,7 +13,7 @@ Pipeline of one depth frame (all fixed shapes, jittable, vmappable over episodes
 
 The seal score needs the surface on the cup's ring at sub-millimetre spacing, which a low-resolution cloud
 does not have: the ring and disc sample points are read off the range image by interpolating inverse depth
-(exact for planes), then scored with the formula unchanged. The wrench score needs the object's centroid:
+(exact for planes), along the suction axis (score_candidates), then scored with the formula unchanged. The wrench score needs the object's centroid:
 without object models, the centroid of the candidate's surface segment (connected components of the depth
 image, split at depth jumps) stands in for it; gravity torque only depends on its offset across the gravity
 direction, so the visible surface's centroid is exact for a top face.
@@ -115,6 +115,13 @@ class PerceptionConfig:
             tracked object one or two candidates a frame, often none that passes the filters, so the choice
             jumps to another object and Alg. 1's shift test answers Surpass.
         focus_radius: radius of the focus region (m).
+        surface_reads: reads of the depth image per seal sample point (>= 1), each on the camera ray through
+            the point's tangent-plane offset lifted to the surface height of the read before, so the height
+            is taken along the suction axis (exact for planes after one read; see score_candidates). 0: the
+            earlier single read along the camera ray, scored where it lands (kept for A/B comparisons).
+        max_drop: a seal sample point more than this (m) below the tangent plane is no surface of the
+            candidate's (an 8 mm ball under a 10 mm cup: its ring reads the floor 26 mm down, level, which the
+            formula alone would call a seal); it counts as not seen, and an empty ring bin scores 0.
     """
 
     n_candidates: int = 64
@@ -132,10 +139,16 @@ class PerceptionConfig:
     max_tilt_deg: float = 35.0
     n_focus: int = 0
     focus_radius: float = 0.03
+    surface_reads: int = 2
+    max_drop: float = 0.005
 
     def __post_init__(self):
         if not 1 <= self.n_candidates <= 4096:
             raise ValueError(f"PerceptionConfig.n_candidates must be in [1, 4096], got {self.n_candidates}")
+        if not 0.0 < self.max_drop <= 0.05:
+            raise ValueError(f"PerceptionConfig.max_drop must be in (0, 0.05] m, got {self.max_drop}")
+        if not 0 <= self.surface_reads <= 8:
+            raise ValueError(f"PerceptionConfig.surface_reads must be in [0, 8], got {self.surface_reads}")
         if not 0 <= self.n_focus < self.n_candidates:
             raise ValueError(f"PerceptionConfig.n_focus must be in [0, n_candidates), got {self.n_focus} "
                              f"(n_candidates {self.n_candidates})")
@@ -439,15 +452,30 @@ def score_candidates(depth: jax.Array, intr: Intrinsics, T_world_camera: jax.Arr
                      cfg: PerceptionConfig = PerceptionConfig()) -> tuple[jax.Array, jax.Array]:
     """Seal and wrench scores (N,), (N,) of candidates at position (N, 3) with outward normal (N, 3).
 
-    The seal score's ring and disc points are read off the depth image (`sample_surface`); centroid
-    (N, 3) is the object centroid used by the wrench score.
+    The seal score's ring and disc points are read off the depth image (`sample_surface`) along the suction
+    axis, as a cup sees them: a camera ray through a tangent-plane point meets a curved or tilted surface at
+    another radius (1 mm off for 1 mm of height at 45 deg), outside the 1 mm ring band, so one read along the
+    camera ray emptied ring bins and scored sealable curved patches 0. Each point is read again on the camera
+    ray through the tangent-plane offset lifted to the height found (cfg.surface_reads fixed-point reads), and
+    scored at its offset. centroid (N, 3) is the object centroid used by the wrench score.
     """
     offsets = jnp.asarray(seal_offsets(cfg), jnp.float32)  # (S, 2)
 
     def one(p, n, cent):
         R = tangent_frame(n)
-        q, q_ok = sample_surface(depth, intr, T_world_camera, p + offsets @ R[:, :2].T)
-        return seal_score((q - p) @ R, q_ok, cfg.suction), wrench_score(cent - p, R, cfg.suction)
+        off = offsets @ R[:, :2].T  # (S, 3) in the tangent plane
+        if cfg.surface_reads == 0:  # one read along the camera ray, scored where it lands (for A/B only)
+            q, q_ok = sample_surface(depth, intr, T_world_camera, p + off)
+            local = (q - p) @ R
+            h = local[:, 2]
+        else:
+            h = jnp.zeros(offsets.shape[0])  # surface height above the tangent plane at each offset
+            for _ in range(cfg.surface_reads):
+                q, q_ok = sample_surface(depth, intr, T_world_camera, p + off + h[:, None] * n)
+                h = jnp.where(q_ok, (q - p) @ n, h)
+            local = jnp.concatenate([offsets, h[:, None]], -1)
+        q_ok = q_ok & (h > -cfg.max_drop)  # farther below, the rim would hang over another surface
+        return seal_score(local, q_ok, cfg.suction), wrench_score(cent - p, R, cfg.suction)
 
     return jax.vmap(one)(position, normal, centroid)
 

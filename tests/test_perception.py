@@ -148,6 +148,37 @@ def test_seal_on_flat_face_edge_and_small_sphere(frame):
     assert seal_n[0] > 0.6, seal_n  # D435 noise at 0.38 m (0.4 mm) costs a little fit
 
 
+def test_seal_on_a_sphere_seen_obliquely_matches_the_closed_form():
+    """On a sphere, the cup's ring about any radial normal lies at one height: the exact seal score is 1.
+
+    Seen obliquely, a camera ray through a tangent-plane ring point meets the sphere at another radius, outside the
+    1 mm ring band; scored there (one read along the camera ray) the ring's bins empty and the seal is 0.
+    """
+    R0 = 0.04
+    m = mujoco.MjModel.from_xml_string(_bin_xml(f'<geom type="sphere" pos="0 0 {R0}" size="{R0}" material="m"/>'))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    offs = jnp.asarray(perception.seal_offsets(perception.PerceptionConfig()), jnp.float32)
+    for cam_x, polar_deg in ((0.0, 30.0), (0.25, 0.0)):  # overhead camera, tilted normal; oblique camera, top
+        T = np.eye(4)
+        T[:3, 3] = [cam_x, 0.0, 0.40]
+        z = np.array([0.0, 0.0, R0]) - T[:3, 3]
+        z /= np.linalg.norm(z)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+        depth = sensors.depth_image_mujoco(m, d, T, INTR)
+        a = np.deg2rad(polar_deg)
+        n = np.array([np.sin(a), 0.0, np.cos(a)])
+        p = np.array([0.0, 0.0, R0]) + R0 * n
+        seal, _ = _score_at(depth, T, [p], normal=n)
+        assert seal[0] > 0.95, (cam_x, polar_deg, seal)
+        R = perception.tangent_frame(jnp.asarray(n, jnp.float32))
+        pj = jnp.asarray(p, jnp.float32)
+        q, ok = perception.sample_surface(jnp.asarray(depth), INTR, jnp.asarray(T, jnp.float32), pj + offs @ R[:, :2].T)
+        assert float(perception.seal_score((q - pj) @ R, ok)) < 0.05  # the camera-ray read misses this seal
+
+
 def test_wrench_falls_off_away_from_the_centroid(frame):
     depth, T, _ = frame
     offs = np.array([0.0, 0.01, 0.02, 0.03])
