@@ -100,8 +100,13 @@ def main():
             hit = pts - 0.05 * z + np.where(np.isfinite(dist), dist, 0.0)[:, None] * z
             local = (hit - p) @ R
             ok = np.isfinite(dist) & (local[:, 2] > -pcfg.max_drop)  # as score_candidates masks them
+            rho = np.linalg.norm(local[:, :2], axis=-1)
             row = dict(trial=trials[i], tick=k,
-                       true=float(true_seal(jnp.asarray(local, jnp.float32), jnp.asarray(ok))))
+                       true=float(true_seal(jnp.asarray(local, jnp.float32), jnp.asarray(ok))),
+                       true_read_frac=float(ok.mean()),
+                       true_collide=bool(np.any(ok & (rho < pcfg.suction.cup_radius)
+                                                & (local[:, 2] > pcfg.suction.collision_height))),
+                       true_h_range=[float(local[ok, 2].min()), float(local[ok, 2].max())] if ok.any() else None)
             Tc = sensors.camera_pose_from_data(d.cam_xpos[ep.wrist_cam], d.cam_xmat[ep.wrist_cam])
             args = (jnp.asarray(Tc, jnp.float32), jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32))
             for j, s in enumerate(sizes):

@@ -119,6 +119,8 @@ class PerceptionConfig:
             the point's tangent-plane offset lifted to the surface height of the read before, so the height
             is taken along the suction axis (exact for planes after one read; see score_candidates). 0: the
             earlier single read along the camera ray, scored where it lands (kept for A/B comparisons).
+        read_tol: a sample whose last read lands farther than this (m) across the axis from its offset has
+            not converged onto the surface there (a side face seen past an edge, a drop) and counts as not seen.
         max_drop: a seal sample point more than this (m) below the tangent plane is no surface of the
             candidate's (an 8 mm ball under a 10 mm cup: its ring reads the floor 26 mm down, level, which the
             formula alone would call a seal); it counts as not seen, and an empty ring bin scores 0.
@@ -139,12 +141,15 @@ class PerceptionConfig:
     max_tilt_deg: float = 35.0
     n_focus: int = 0
     focus_radius: float = 0.03
-    surface_reads: int = 2
+    surface_reads: int = 3
     max_drop: float = 0.005
+    read_tol: float = 0.001
 
     def __post_init__(self):
         if not 1 <= self.n_candidates <= 4096:
             raise ValueError(f"PerceptionConfig.n_candidates must be in [1, 4096], got {self.n_candidates}")
+        if not 0.0 < self.read_tol <= 0.01:
+            raise ValueError(f"PerceptionConfig.read_tol must be in (0, 0.01] m, got {self.read_tol}")
         if not 0.0 < self.max_drop <= 0.05:
             raise ValueError(f"PerceptionConfig.max_drop must be in (0, 0.05] m, got {self.max_drop}")
         if not 0 <= self.surface_reads <= 8:
@@ -457,7 +462,10 @@ def score_candidates(depth: jax.Array, intr: Intrinsics, T_world_camera: jax.Arr
     another radius (1 mm off for 1 mm of height at 45 deg), outside the 1 mm ring band, so one read along the
     camera ray emptied ring bins and scored sealable curved patches 0. Each point is read again on the camera
     ray through the tangent-plane offset lifted to the height found (cfg.surface_reads fixed-point reads), and
-    scored at its offset. centroid (N, 3) is the object centroid used by the wrench score.
+    scored at its offset. A read that has not converged onto its offset (more than cfg.read_tol across the axis:
+    past an edge the camera ray meets the side face or the floor, not the surface under the rim) counts as not
+    seen, so a ring hanging over an edge empties its bins there and scores 0. centroid (N, 3) is the object
+    centroid used by the wrench score.
     """
     offsets = jnp.asarray(seal_offsets(cfg), jnp.float32)  # (S, 2)
 
@@ -474,6 +482,8 @@ def score_candidates(depth: jax.Array, intr: Intrinsics, T_world_camera: jax.Arr
                 q, q_ok = sample_surface(depth, intr, T_world_camera, p + off + h[:, None] * n)
                 h = jnp.where(q_ok, (q - p) @ n, h)
             local = jnp.concatenate([offsets, h[:, None]], -1)
+            # unconverged (the last read landed away from its offset: a side face or a drop past an edge)
+            q_ok = q_ok & (jnp.linalg.norm(((q - p) @ R)[:, :2] - offsets, axis=-1) < cfg.read_tol)
         q_ok = q_ok & (h > -cfg.max_drop)  # farther below, the rim would hang over another surface
         return seal_score(local, q_ok, cfg.suction), wrench_score(cent - p, R, cfg.suction)
 

@@ -179,6 +179,33 @@ def test_seal_on_a_sphere_seen_obliquely_matches_the_closed_form():
         assert float(perception.seal_score((q - pj) @ R, ok)) < 0.05  # the camera-ray read misses this seal
 
 
+def test_seal_at_a_box_edge_seen_obliquely():
+    """Box top (x in [-0.1, 0], z = 0.07) seen from the +x side, whose side face the camera sees.
+
+    Closed form: the 10 mm cup ring at 8 mm from the edge overhangs it by 2 mm (7 cm drop: no seal); at 12 mm it
+    lies on the face (seal 1). The side face seen past the edge must not pass for surface under the rim.
+    """
+    m = mujoco.MjModel.from_xml_string(_bin_xml(OBJECTS))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    for cam_x in (0.15, 0.3):
+        T = np.eye(4)
+        T[:3, 3] = [cam_x, 0.02, 0.40]
+        z = np.array([0.0, 0.02, 0.07]) - T[:3, 3]
+        z /= np.linalg.norm(z)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+        depth = sensors.depth_image_mujoco(m, d, T, INTR)
+        pts = jnp.asarray([[-0.008, 0.02, 0.07], [-0.012, 0.02, 0.07], [-0.05, 0.02, 0.07]], jnp.float32)
+        n = jnp.tile(jnp.asarray([0.0, 0.0, 1.0]), (3, 1))
+        for reads in (2, 3):  # with 2 reads and no convergence test the 8 mm point scored 0.59
+            cfg = perception.PerceptionConfig(surface_reads=reads)
+            seal = np.asarray(perception.score_candidates(jnp.asarray(depth), INTR, jnp.asarray(T, jnp.float32), pts,
+                                                          n, pts, cfg)[0])
+            assert seal[0] < 0.05 and seal[1] > 0.8 and seal[2] > 0.95, (cam_x, reads, seal)
+
+
 def test_wrench_falls_off_away_from_the_centroid(frame):
     depth, T, _ = frame
     offs = np.array([0.0, 0.01, 0.02, 0.03])
