@@ -11,49 +11,36 @@ is used). The angle between the axis and the hit surface's inward normal is what
 import argparse
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _track  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="table1")
-    ap.add_argument("--cell", type=int, default=0)
-    ap.add_argument("--method", default="dbpf")
-    ap.add_argument("--trials", default="0,1,2,3", help="comma-separated trial indices of the cell")
+    _track.add_args(ap)
     ap.add_argument("--out", default=None, help="write the per-frame errors as JSON here")
     a = ap.parse_args()
 
     import mujoco
 
-    from dbpf_jax import experiments, loop, task
-
-    cfg = experiments.load_config(experiments.builtin_configs().get(a.config, a.config))
-    cell = cfg.cells[a.cell]
-    trials = [int(x) for x in a.trials.split(",")]
-    ep = loop.Episodes(cell, "cpu", loop.LoopConfig.quality("full"))
+    cfg, cell, trials, ep = _track.episodes(a)
     m = ep.sc.model
     obj_geoms = {int(g) for g in np.asarray(ep.env.ids["obj_geom"])}
-    bin_dof = np.asarray(ep.env.ids["bin_dof"])
-    lookahead = ep.cfg.agent.lookahead
     rows = []
 
     def on_tick(k, state, cmd, depth):
-        if k % ep.cfg.agent.depth_every:
-            return
-        modes, T = np.asarray(cmd.mode), np.asarray(cmd.T_target, np.float64)
-        for i, d in enumerate(state.datas):
-            if modes[i] != task.Mode.TRACK:
-                continue
-            z = T[i, :3, 2]
-            r = np.append(d.qvel[bin_dof] * lookahead, 0.0)  # the bin's x, y slides
+        for i, d, z, p in _track.track_targets(ep, k, state, cmd):
             gid, nrm = np.zeros(1, np.int32), np.zeros(3)
-            dist = mujoco.mj_ray(m, d, T[i, :3, 3] - r + 0.01 * z, z, None, 1, -1, gid, nrm)
+            dist = mujoco.mj_ray(m, d, p + 0.01 * z, z, None, 1, -1, gid, nrm)
             if 0 <= dist <= 0.2 and int(gid[0]) in obj_geoms:
                 rows.append(dict(trial=trials[i], tick=k, error_deg=math.degrees(math.acos(np.clip(-nrm @ z, -1, 1)))))
 
-    seeds = [cfg.trial_seed(cell, a.method, i) for i in trials]
-    res, _ = loop.run_cpu(ep, a.method, seeds, on_tick=on_tick)
+    res = _track.run(a, cfg, cell, ep, trials, on_tick)
     e = np.array([r["error_deg"] for r in rows])
     summary = dict(trials=trials, success=[bool(r.success) for r in res], frames=len(e),
                    median_deg=float(np.median(e)), p90_deg=float(np.percentile(e, 90)), max_deg=float(e.max()),

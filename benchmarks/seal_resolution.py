@@ -18,16 +18,18 @@ correlation over the same frames.
 import argparse
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _track  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="table1")
-    ap.add_argument("--cell", type=int, default=0)
-    ap.add_argument("--method", default="dbpf")
-    ap.add_argument("--trials", default="0,1,2,3", help="comma-separated trial indices of the cell")
+    _track.add_args(ap)
     ap.add_argument("--sizes", default="96x54,192x108,384x216", help="comma-separated WxH depth sizes to score at")
     ap.add_argument("--good", type=float, default=0.5, help="a perceived seal at or above this counts as accepted")
     ap.add_argument("--bad", type=float, default=0.2, help="a true seal below this counts as one the cup fails")
@@ -44,19 +46,14 @@ def main():
     import jax.numpy as jnp
     import mujoco
 
-    from dbpf_jax import experiments, loop, sensors, task
+    from dbpf_jax import sensors
     from dbpf_jax import perception as perc
 
-    cfg = experiments.load_config(experiments.builtin_configs().get(a.config, a.config))
-    cell = cfg.cells[a.cell]
-    trials = [int(x) for x in a.trials.split(",")]
-    ep = loop.Episodes(cell, "cpu", loop.LoopConfig.quality("full"))
+    cfg, cell, trials, ep = _track.episodes(a)
     m = ep.sc.model
     pcfg = ep.cfg.agent.perception
     robot_root = int(m.body_rootid[ep.flange_body])
     robot_geom = np.array([int(m.body_rootid[m.geom_bodyid[g]]) == robot_root for g in range(m.ngeom)])
-    bin_dof = np.asarray(ep.env.ids["bin_dof"])
-    lookahead = ep.cfg.agent.lookahead
     standoff = ep.cfg.agent.task.standoff
     skipped = [0]
     offsets = perc.seal_offsets(pcfg)  # (S, 2)
@@ -81,15 +78,8 @@ def main():
         return math.inf
 
     def on_tick(k, state, cmd, _depth):
-        if k % ep.cfg.agent.depth_every:
-            return
-        modes, T = np.asarray(cmd.mode), np.asarray(cmd.T_target, np.float64)
-        for i, d in enumerate(state.datas):
-            if modes[i] != task.Mode.TRACK:
-                continue
-            z = T[i, :3, 2]  # approach axis, into the surface
-            # Track's target is the hover pose, `standoff` back along the axis from the surface point
-            p = T[i, :3, 3] + standoff * z - np.append(d.qvel[bin_dof] * lookahead, 0.0)
+        for i, d, z, p_hover in _track.track_targets(ep, k, state, cmd):
+            p = p_hover + standoff * z  # Track's target is the hover pose, `standoff` back along the axis
             if abs(ray(d, p - 0.05 * z, z) - 0.05) > 0.01:  # Track without a target holds the observe pose
                 skipped[0] += 1
                 continue
@@ -125,8 +115,7 @@ def main():
                 row[f"{s[0]}x{s[1]}_noisy"] = float(score[s](noisy, *args))
             rows.append(row)
 
-    seeds = [cfg.trial_seed(cell, a.method, i) for i in trials]
-    res, _ = loop.run_cpu(ep, a.method, seeds, on_tick=on_tick)
+    res = _track.run(a, cfg, cell, ep, trials, on_tick)
     tru = np.array([r["true"] for r in rows])
     table = {}
     for s in sizes:

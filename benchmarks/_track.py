@@ -1,0 +1,43 @@
+"""The Track targets of a C MuJoCo closed loop at its depth frames (shared by normal_error.py, seal_resolution.py)."""
+import numpy as np
+
+
+def add_args(ap):
+    """The episode arguments: --config, --cell, --method, --trials."""
+    ap.add_argument("--config", default="table1")
+    ap.add_argument("--cell", type=int, default=0)
+    ap.add_argument("--method", default="dbpf")
+    ap.add_argument("--trials", default="0,1,2,3", help="comma-separated trial indices of the cell")
+
+
+def episodes(a):
+    """(sweep config, cell, trial indices, loop.Episodes on C MuJoCo at the full preset) for the parsed args."""
+    from dbpf_jax import experiments, loop
+
+    cfg = experiments.load_config(experiments.builtin_configs().get(a.config, a.config))
+    cell = cfg.cells[a.cell]
+    return cfg, cell, [int(x) for x in a.trials.split(",")], loop.Episodes(cell, "cpu", loop.LoopConfig.quality("full"))
+
+
+def run(a, cfg, cell, ep, trials, on_tick):
+    """Run the trials' episodes in one batch with on_tick; returns their results."""
+    from dbpf_jax import loop
+
+    return loop.run_cpu(ep, a.method, [cfg.trial_seed(cell, a.method, i) for i in trials], on_tick=on_tick)[0]
+
+
+def track_targets(ep, k, state, cmd):
+    """For `loop.run_cpu(on_tick=...)`: at a depth-frame tick k, yield (i, data, z, p) for every episode i in Track.
+
+    z is the target's approach axis (into the surface); p its position with the Kalman look-ahead taken back off
+    (the Track target leads the bin by v_bin * lookahead, about 8 mm at 8 cm/s; the bin's true velocity is used).
+    """
+    from dbpf_jax import task
+
+    if k % ep.cfg.agent.depth_every:
+        return
+    bin_dof = np.asarray(ep.env.ids["bin_dof"])  # the bin's x, y slides
+    modes, T = np.asarray(cmd.mode), np.asarray(cmd.T_target, np.float64)
+    for i, d in enumerate(state.datas):
+        if modes[i] == task.Mode.TRACK:
+            yield i, d, T[i, :3, 2], T[i, :3, 3] - np.append(d.qvel[bin_dof] * ep.cfg.agent.lookahead, 0.0)
