@@ -61,7 +61,6 @@ def main():
     score = {s: jax.jit(lambda d, T, p, n, i=intrs[s]: perc.score_candidates(d, i, T, p[None], n[None], p[None],
                                                                               pcfg)[0][0]) for s in sizes}
     noise = {s: jax.jit(lambda d, k, i=intrs[s]: sensors.add_depth_noise(d, k, i)) for s in sizes}
-    diag = jax.jit(lambda dep, T, pts: perc.sample_surface(dep, intrs[sizes[0]], T, pts))
     true_seal = jax.jit(lambda q, ok: perc.seal_score(q, ok, pcfg.suction))
     rows = []
 
@@ -99,17 +98,9 @@ def main():
                        true_h_range=[float(local[ok, 2].min()), float(local[ok, 2].max())] if ok.any() else None)
             Tc = sensors.camera_pose_from_data(d.cam_xpos[ep.wrist_cam], d.cam_xmat[ep.wrist_cam])
             args = (jnp.asarray(Tc, jnp.float32), jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32))
-            for j, s in enumerate(sizes):
+            row["cam_range"] = float((p - Tc[:3, 3]) @ Tc[:3, 2])
+            for s in sizes:
                 clean = jnp.asarray(sensors.depth_image_mujoco(m, d, Tc, intrs[s], bodyexclude=ep.flange_body))
-                if j == 0:  # why a perceived seal is 0: samples read, collision, camera range
-                    q, q_ok = diag(clean, args[0], jnp.asarray(pts, jnp.float32))
-                    loc = (np.asarray(q, np.float64) - p) @ R
-                    q_ok = np.asarray(q_ok)
-                    rho = np.linalg.norm(loc[:, :2], axis=-1)
-                    row["read_frac"] = float(q_ok.mean())
-                    row["collide"] = bool(np.any(q_ok & (rho < pcfg.suction.cup_radius)
-                                                 & (loc[:, 2] > pcfg.suction.collision_height)))
-                    row["cam_range"] = float((p - Tc[:3, 3]) @ Tc[:3, 2])
                 noisy = noise[s](clean, jax.random.PRNGKey(1000 * trials[i] + k))
                 row[f"{s[0]}x{s[1]}"] = float(score[s](clean, *args))
                 row[f"{s[0]}x{s[1]}_noisy"] = float(score[s](noisy, *args))

@@ -13,10 +13,10 @@ Pipeline of one depth frame (all fixed shapes, jittable, vmappable over episodes
 
 The seal score needs the surface on the cup's ring at sub-millimetre spacing, which a low-resolution cloud
 does not have: the ring and disc sample points are read off the range image by interpolating inverse depth
-(exact for planes), along the suction axis (score_candidates), then scored with the formula unchanged. The wrench score needs the object's centroid:
-without object models, the centroid of the candidate's surface segment (connected components of the depth
-image, split at depth jumps) stands in for it; gravity torque only depends on its offset across the gravity
-direction, so the visible surface's centroid is exact for a top face.
+(exact for planes), along the suction axis (score_candidates), then scored with the formula unchanged. The
+wrench score needs the object's centroid: without object models, the centroid of the candidate's surface segment
+(connected components of the depth image, split at depth jumps) stands in for it; gravity torque only depends on
+its offset across the gravity direction, so the visible surface's centroid is exact for a top face.
 """
 
 from __future__ import annotations
@@ -115,10 +115,11 @@ class PerceptionConfig:
             tracked object one or two candidates a frame, often none that passes the filters, so the choice
             jumps to another object and Alg. 1's shift test answers Surpass.
         focus_radius: radius of the focus region (m).
-        surface_reads: reads of the depth image per seal sample point (>= 1), each on the camera ray through
+        surface_reads: reads of the depth image per seal sample point, each on the camera ray through
             the point's tangent-plane offset lifted to the surface height of the read before, so the height
             is taken along the suction axis (exact for planes after one read; see score_candidates). 0: the
-            earlier single read along the camera ray, scored where it lands (kept for A/B comparisons).
+            earlier single read along the camera ray, scored where it lands (kept for A/B comparisons;
+            max_drop applies to it too).
         read_tol: a sample whose last read lands farther than this (m) across the axis from its offset has
             not converged onto the surface there (a side face seen past an edge, a drop) and counts as not seen.
         max_drop: a seal sample point more than this (m) below the tangent plane is no surface of the

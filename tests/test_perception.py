@@ -125,14 +125,14 @@ def frame():
     return depth, T, obj
 
 
-_score_jit = jax.jit(perception.score_candidates, static_argnums=(1,))
+_score_jit = jax.jit(perception.score_candidates, static_argnums=(1, 6))
 
 
-def _score_at(depth, T, pts, normal=(0, 0, 1.0), centroid=None):
+def _score_at(depth, T, pts, normal=(0, 0, 1.0), centroid=None, cfg=perception.PerceptionConfig()):
     pts = jnp.asarray(pts, jnp.float32)
     n = jnp.tile(jnp.asarray(normal, jnp.float32), (len(pts), 1))
     cent = pts if centroid is None else jnp.tile(jnp.asarray(centroid, jnp.float32), (len(pts), 1))
-    seal, wrench = _score_jit(jnp.asarray(depth), INTR, jnp.asarray(T, jnp.float32), pts, n, cent)
+    seal, wrench = _score_jit(jnp.asarray(depth), INTR, jnp.asarray(T, jnp.float32), pts, n, cent, cfg)
     return np.asarray(seal), np.asarray(wrench)
 
 
@@ -148,6 +148,18 @@ def test_seal_on_flat_face_edge_and_small_sphere(frame):
     assert seal_n[0] > 0.6, seal_n  # D435 noise at 0.38 m (0.4 mm) costs a little fit
 
 
+def _look_at(target, pos):
+    """T_world_camera (optical frame: z forward) at pos looking at target, x horizontal."""
+    T = np.eye(4)
+    T[:3, 3] = pos
+    z = np.asarray(target, float) - T[:3, 3]
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    return T
+
+
 def test_seal_on_a_sphere_seen_obliquely_matches_the_closed_form():
     """On a sphere, the cup's ring about any radial normal lies at one height: the exact seal score is 1.
 
@@ -160,13 +172,7 @@ def test_seal_on_a_sphere_seen_obliquely_matches_the_closed_form():
     mujoco.mj_forward(m, d)
     offs = jnp.asarray(perception.seal_offsets(perception.PerceptionConfig()), jnp.float32)
     for cam_x, polar_deg in ((0.0, 30.0), (0.25, 0.0)):  # overhead camera, tilted normal; oblique camera, top
-        T = np.eye(4)
-        T[:3, 3] = [cam_x, 0.0, 0.40]
-        z = np.array([0.0, 0.0, R0]) - T[:3, 3]
-        z /= np.linalg.norm(z)
-        x = np.cross([0.0, 1.0, 0.0], z)
-        x /= np.linalg.norm(x)
-        T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+        T = _look_at([0.0, 0.0, R0], [cam_x, 0.0, 0.40])
         depth = sensors.depth_image_mujoco(m, d, T, INTR)
         a = np.deg2rad(polar_deg)
         n = np.array([np.sin(a), 0.0, np.cos(a)])
@@ -189,20 +195,11 @@ def test_seal_at_a_box_edge_seen_obliquely():
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     for cam_x in (0.15, 0.3):
-        T = np.eye(4)
-        T[:3, 3] = [cam_x, 0.02, 0.40]
-        z = np.array([0.0, 0.02, 0.07]) - T[:3, 3]
-        z /= np.linalg.norm(z)
-        x = np.cross([0.0, 1.0, 0.0], z)
-        x /= np.linalg.norm(x)
-        T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+        T = _look_at([0.0, 0.02, 0.07], [cam_x, 0.02, 0.40])
         depth = sensors.depth_image_mujoco(m, d, T, INTR)
-        pts = jnp.asarray([[-0.008, 0.02, 0.07], [-0.012, 0.02, 0.07], [-0.05, 0.02, 0.07]], jnp.float32)
-        n = jnp.tile(jnp.asarray([0.0, 0.0, 1.0]), (3, 1))
         for reads in (2, 3):  # with 2 reads and no convergence test the 8 mm point scored 0.59
-            cfg = perception.PerceptionConfig(surface_reads=reads)
-            seal = np.asarray(perception.score_candidates(jnp.asarray(depth), INTR, jnp.asarray(T, jnp.float32), pts,
-                                                          n, pts, cfg)[0])
+            seal, _ = _score_at(depth, T, [[-0.008, 0.02, 0.07], [-0.012, 0.02, 0.07], [-0.05, 0.02, 0.07]],
+                                cfg=perception.PerceptionConfig(surface_reads=reads))
             assert seal[0] < 0.05 and seal[1] > 0.8 and seal[2] > 0.95, (cam_x, reads, seal)
 
 
