@@ -17,7 +17,13 @@
 #             without warp-clang.so, Warp's CPU compiler, which a CUDA device never loads (2 calls)
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #
-# SWEEP_ARGS="--batch 300 --mjx-impl warp" runs a table's episodes on MuJoCo Warp.
+# The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
+# JAX implementation's physics throughput, and about 2x its closed-loop rate at 100-300 episodes), else on JAX;
+# MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf".
+# Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
+# a batch takes about as long at 100 episodes as at 300, so size batches to the call: on Warp a batch of 300 takes
+# 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
+# compiles its kernels for minutes; later calls on the same machine reuse its kernel cache.
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl; ../shared/device/wheels.sh),
 # .gpu (panda_description from example-robot-data, and results/*.sqlite of an earlier, interrupted call: the
@@ -33,11 +39,17 @@ export PYTHONPATH=/tmp/site:$PWD DBPF_PANDA_DESCRIPTION=$PWD/.gpu/panda_descript
 for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
 
+mjx_impl() {  # warp where warp-lang imports (the warp stage installs it), unless MJX_IMPL says otherwise
+  if [ -n "${MJX_IMPL:-}" ]; then echo "$MJX_IMPL"
+  elif python3 -c "import warp" 2>/dev/null; then echo warp
+  else echo jax; fi
+}
+
 sweep() {  # name db-stem [extra sweep args]
   local name=$1 stem=$2; shift 2
   [ -f ".gpu/results/$stem.sqlite" ] && cp ".gpu/results/$stem.sqlite" "$OUT/$stem.sqlite"
   /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
-    --no-progress "$@" \
+    --no-progress --mjx-impl "$(mjx_impl)" "$@" \
     2> >(grep -v -i -E "warp|^\s+(Average|Page size|Swaps|File system|Socket|Signals|Minor|Major|Voluntary|Involuntary|Percent|System time|User time|Command|Exit status)" >&2)
   python3 -m dbpf_jax.cli report "$OUT/$stem.sqlite" --plots "$OUT/$stem.png" --out "$OUT/$stem.md" || true
 }
@@ -53,10 +65,10 @@ for stage in "$@"; do
              *) python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "/tmp/$name" ;;
            esac \
         && python3 -c "import warp; print('warp', warp.__version__)" | tee "$OUT/warp.txt" || echo "warp install failed" ;;
-    physics)
+    physics)  # the rows go to $OUT/physics.log as they are measured, so a call cut by its time limit keeps them
       python3 benchmarks/env_throughput.py --backends mjx --batches "${PHYSICS_BATCHES:-1024,4096}" --ticks "${PHYSICS_TICKS:-50}" \
-        ${PHYSICS_IMPLS:+--impls $PHYSICS_IMPLS} --out "$OUT" 2>&1 \
-        | grep -v -i -E "^warp |^module |^   " | tail -20 ;;
+        ${PHYSICS_IMPLS:+--impls $PHYSICS_IMPLS} --out "$OUT" > "$OUT/physics.log" 2>&1
+      grep -E '^\{|^wrote|Error' "$OUT/physics.log" | tail -20 ;;
     table1)
       sweep table1 table1_gpu ${SWEEP_ARGS:-} ;;
     table2)

@@ -49,6 +49,8 @@ class SelectConfig:
         alpha_rot, alpha_pos: alpha_1, alpha_2 of Eq. 8.
         kappa: sharpness of the direction interpolation (128 directions are ~18 deg apart).
         gate_unreachable: exclude candidates the scorer calls unreachable (mean score < -0.5).
+        u_min: exclude candidates whose suction score U(s) is below this (0: none excluded). Without it the
+            consistency term (up to w3 / pd_floor) can keep a target that cannot seal (U = 0) ahead of sealable ones.
         m_min: Alg. 1's threshold on the TAM part (used by the resight policy, not here).
     """
 
@@ -63,9 +65,12 @@ class SelectConfig:
     alpha_pos: float = 1.0
     kappa: float = 20.0
     gate_unreachable: bool = True
+    u_min: float = 0.0
     m_min: float = 0.3
 
     def __post_init__(self):
+        if not 0.0 <= self.u_min <= 1.0:
+            raise ValueError(f"SelectConfig.u_min must be in [0, 1] (U(s) is a score in [0, 1]), got {self.u_min}")
         for name in ("pd_floor", "z_floor", "kappa"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -79,7 +84,7 @@ class SelectConfig:
             w=f([self.w_access, self.w_tam, self.w_consistency, self.w_height, self.w_suction]),
             pd_floor=f(self.pd_floor), z_floor=f(self.z_floor), alpha_rot=f(self.alpha_rot),
             alpha_pos=f(self.alpha_pos), kappa=f(self.kappa), gate=f(float(self.gate_unreachable)),
-            m_min=f(self.m_min))
+            u_min=f(self.u_min), m_min=f(self.m_min))
 
 
 @flax.struct.dataclass
@@ -93,6 +98,7 @@ class SelectParams:
     alpha_pos: jax.Array
     kappa: jax.Array
     gate: jax.Array  # 1.0: unreachable candidates excluded; 0.0: not
+    u_min: jax.Array  # candidates with U(s) below this are excluded
     m_min: jax.Array
 
 
@@ -190,7 +196,7 @@ def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t:
     M_tam = w[0] * T_access + w[1] * T_goal
     M = M_tam + w[2] * consistency + w[3] * height + w[4] * U
     reachable = jnp.mean(scores_s, axis=-1) > -0.5
-    usable = valid & (reachable | (params.gate < 0.5)) & jnp.isfinite(M)
+    usable = valid & (reachable | (params.gate < 0.5)) & (U >= params.u_min) & jnp.isfinite(M)
     M = jnp.where(usable, M, _NEG)
     index = jnp.argmax(M)
     found = jnp.any(usable)

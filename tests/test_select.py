@@ -94,6 +94,22 @@ def test_consistency_breaks_a_tie_toward_the_previous_target():
         np.testing.assert_allclose(float(sel.M[k] - sel.M[other]), w3 / max(pd, 0.02) - w3 / pd_o, rtol=1e-4)
 
 
+def test_suction_gate_drops_a_held_target_that_cannot_seal():
+    """The agent's consistency weight (0.15 / pd_floor = 7.5) holds the previous target even with U = 0 against a
+    sealable one (U = 0.9); SelectConfig.u_min excludes it, and with every candidate below it nothing is found."""
+    pos = np.array([[0.5, -0.1, 0.1], [0.5, 0.1, 0.1]])
+    T_t, T_prev = T_tool((0.5, 0.0, 0.4)), T_tool(pos[0])
+    held = SelectConfig(w_consistency=0.15)
+    assert int(call(held, const_scorer, cands(pos, [0.0, 0.9]), T_t, T_prev, True).index) == 0
+    gated = dataclasses.replace(held, u_min=0.1)
+    sel = call(gated, const_scorer, cands(pos, [0.0, 0.9]), T_t, T_prev, True)
+    assert int(sel.index) == 1 and not bool(sel.usable[0]) and bool(sel.found)
+    sel = call(gated, const_scorer, cands(pos, [0.05, 0.09]), T_t, T_prev, True)
+    assert not bool(sel.found)
+    with pytest.raises(ValueError, match="u_min"):
+        SelectConfig(u_min=1.5)
+
+
 def test_terms_against_numpy():
     """T_access and T_goal come from the scorer's rows in the Eq. 4 / Eq. 10 directions; Z is normalised by the
     mean height of the valid candidates."""
