@@ -37,6 +37,12 @@ class KalmanConfig:
         init_vel_std: prior std of the velocity at reset (m/s); the conveyor's top speed is 0.1 m/s.
         init_yaw_rate_std: prior std of the yaw rate at reset (rad/s).
         reset_after: a measurement after this long without one resets the filter (s).
+        maneuver_nis: a push or a speed step is detected when the position innovation's normalised squared
+            size (NIS, chi-square with 2 degrees of freedom for a steady bin) exceeds this; 0 turns the test off.
+            20 is its 0.005 % tail: a false alarm about every 12 min at 30 Hz on a steady bin.
+        maneuver_vel_std: on a detection the velocity's covariance grows by this std (m/s) before the fusion, so
+            the filter follows the new velocity within a few frames instead of seconds (the low accel_pos that
+            keeps a conveyor's v_bin smooth would otherwise lag a 15 cm/s push by ~17 mm).
     """
 
     sigma_pos: float = 0.002
@@ -46,6 +52,8 @@ class KalmanConfig:
     init_vel_std: float = 0.1
     init_yaw_rate_std: float = 0.1
     reset_after: float = 1.0
+    maneuver_nis: float = 20.0
+    maneuver_vel_std: float = 0.1
 
     def __post_init__(self):
         for name in ("sigma_pos", "sigma_yaw", "accel_pos", "accel_yaw", "init_vel_std", "init_yaw_rate_std",
@@ -53,6 +61,10 @@ class KalmanConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"KalmanConfig.{name} must be a positive number, got {v!r}")
+        for name in ("maneuver_nis", "maneuver_vel_std"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0):
+                raise ValueError(f"KalmanConfig.{name} must be a number >= 0 (0: no maneuver test), got {v!r}")
 
 
 @flax.struct.dataclass
@@ -65,6 +77,7 @@ class KFState:
     since_seen: () time since the last fused measurement (s).
     n_updates: () int, measurements fused.
     n_bad: () int, measurements flagged present but rejected for NaN/inf.
+    n_maneuvers: () int, measurements whose innovation passed KalmanConfig.maneuver_nis.
     cfg: static noise model.
     """
 
@@ -74,13 +87,15 @@ class KFState:
     since_seen: jax.Array
     n_updates: jax.Array
     n_bad: jax.Array
+    n_maneuvers: jax.Array
     cfg: KalmanConfig = flax.struct.field(pytree_node=False, default=KalmanConfig())
 
 
 def init(cfg: KalmanConfig = KalmanConfig()) -> KFState:
     """An empty filter: never seen the bin."""
     return KFState(x=jnp.zeros(6), P=jnp.eye(6), initialized=jnp.array(False), since_seen=jnp.array(jnp.inf),
-                   n_updates=jnp.array(0, jnp.int32), n_bad=jnp.array(0, jnp.int32), cfg=cfg)
+                   n_updates=jnp.array(0, jnp.int32), n_bad=jnp.array(0, jnp.int32),
+                   n_maneuvers=jnp.array(0, jnp.int32), cfg=cfg)
 
 
 def wrap_angle(a: jax.Array) -> jax.Array:
@@ -138,9 +153,20 @@ def update(state: KFState, z: jax.Array, has_measurement: jax.Array, dt: jax.Arr
     bad = jnp.asarray(has_measurement) & ~finite
     z = jnp.where(finite, z, 0.0)
 
-    F, Q = transition(dt, state.cfg)
+    c = state.cfg
+    F, Q = transition(dt, c)
     x_pred = F @ state.x
-    pred = state.replace(x=x_pred.at[2].set(wrap_angle(x_pred[2])), P=F @ state.P @ F.T + Q)
+    P_pred = F @ state.P @ F.T + Q
+    # maneuver test: the predicted position innovation against its covariance. On a detection the velocity's
+    # covariance grows at the previous time, so F carries it into the position-velocity cross terms that let
+    # this measurement correct the velocity at once.
+    e = z[:2] - x_pred[:2]
+    S_xy = P_pred[:2, :2] + c.sigma_pos**2 * jnp.eye(2)
+    nis = e @ jnp.linalg.solve(S_xy, e)
+    maneuver = good & state.initialized & (c.maneuver_nis > 0) & (nis > c.maneuver_nis)
+    bump = F @ jnp.diag(jnp.array([0.0, 0.0, 0.0, 1.0, 1.0, 0.0]) * c.maneuver_vel_std**2) @ F.T
+    P_pred = P_pred + jnp.where(maneuver, bump, 0.0)
+    pred = state.replace(x=x_pred.at[2].set(wrap_angle(x_pred[2])), P=P_pred)
     pred = jax.tree.map(lambda a, b: jnp.where(state.initialized, a, b), pred, state)  # no motion before seen
 
     since = state.since_seen + dt
@@ -149,7 +175,8 @@ def update(state: KFState, z: jax.Array, has_measurement: jax.Array, dt: jax.Arr
     new = jax.tree.map(lambda a, b: jnp.where(good, a, b), fused, pred)
     return new.replace(initialized=state.initialized | good, since_seen=jnp.where(good, 0.0, since),
                        n_updates=state.n_updates + good.astype(jnp.int32),
-                       n_bad=state.n_bad + bad.astype(jnp.int32))
+                       n_bad=state.n_bad + bad.astype(jnp.int32),
+                       n_maneuvers=state.n_maneuvers + (maneuver & ~reset).astype(jnp.int32))
 
 
 def predict(state: KFState, lookahead: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -10,20 +10,27 @@ from dbpf_jax.predict import KalmanConfig
 
 
 def _np_filter(zs, has, dts, cfg: KalmanConfig):
-    """Textbook constant-velocity KF in NumPy (float64), same model as dbpf_jax.predict."""
+    """Textbook constant-velocity KF in NumPy (float64), same model as dbpf_jax.predict: on a measurement whose
+    predicted position innovation has NIS > maneuver_nis, the previous velocity covariance grows by
+    maneuver_vel_std^2 before the prediction."""
     x, P, init, since = np.zeros(6), np.eye(6), False, np.inf
     R = np.diag([cfg.sigma_pos**2, cfg.sigma_pos**2, cfg.sigma_yaw**2])
     q = np.diag([cfg.accel_pos, cfg.accel_pos, cfg.accel_yaw])
     H = np.hstack([np.eye(3), np.zeros((3, 3))])
     out = []
     for z, h, dt in zip(zs, has, dts):
+        since += dt
         if init:
             F = np.eye(6)
             F[:3, 3:] = dt * np.eye(3)
             Q = np.block([[dt**3 / 3 * q, dt**2 / 2 * q], [dt**2 / 2 * q, dt * q]])
+            if h and since <= cfg.reset_after and cfg.maneuver_nis > 0:
+                Pp = (F @ P @ F.T + Q)[:2, :2] + cfg.sigma_pos**2 * np.eye(2)
+                e = z[:2] - (F @ x)[:2]
+                if e @ np.linalg.inv(Pp) @ e > cfg.maneuver_nis:
+                    P = P + np.diag([0, 0, 0, 1, 1, 0]) * cfg.maneuver_vel_std**2
             x = F @ x
             P = F @ P @ F.T + Q
-        since += dt
         if h:
             if not init or since > cfg.reset_after:
                 x = np.concatenate([z, np.zeros(3)])
@@ -83,6 +90,35 @@ def test_velocity_after_one_second_of_conveyor_motion():
     assert max(errs) < 0.005, errs
 
 
+def _push_run(cfg, v0, push, seed=0, n=600):
+    """x(t) at v0 (m/s), plus a 15 cm/s step push over 0.6-1.1 s when `push`; 2 mm noise at 30 Hz."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 30.0
+    v = v0 + np.where(push & (t >= 0.6) & (t < 1.1), 0.15, 0.0)
+    x = np.cumsum(v) / 30.0
+    zs = np.stack([x + rng.normal(0, 0.002, n), rng.normal(0, 0.002, n), np.zeros(n)], 1)
+    s, xs = _run(zs, np.ones(n, bool), np.full(n, 1 / 30.0), cfg)
+    return s, np.abs(xs[:, 0] - x), np.abs(xs[:, 3] - v), zs
+
+
+def test_maneuver_test_follows_a_push_and_leaves_a_steady_bin_alone():
+    """A 15 cm/s push (a step in the bin's velocity, as the Disturbed static scene's) lags the filter by 17 mm
+    without the maneuver test and by at most 10 mm with it; a steady 8 cm/s conveyor for 20 s triggers no
+    detection and keeps its velocity error. The NumPy reference implements the same test."""
+    on, off = KalmanConfig(), KalmanConfig(maneuver_nis=0.0)
+    s_on, pos_on, _, zs = _push_run(on, 0.0, True)
+    _, pos_off, _, _ = _push_run(off, 0.0, True)
+    assert pos_off[:60].max() > 0.014 and pos_on[:60].max() < 0.010, (pos_off[:60].max(), pos_on[:60].max())
+    assert 1 <= int(s_on.n_maneuvers) <= 4
+    ref = _np_filter(zs, np.ones(len(zs), bool), np.full(len(zs), 1 / 30.0), on)
+    np.testing.assert_allclose(_run(zs, np.ones(len(zs), bool), np.full(len(zs), 1 / 30.0), on)[1], ref, atol=3e-4)
+    s_on, _, vel_on, _ = _push_run(on, 0.08, False)
+    _, _, vel_off, _ = _push_run(off, 0.08, False)
+    assert int(s_on.n_maneuvers) == 0
+    np.testing.assert_allclose(vel_on[90:], vel_off[90:], atol=1e-6)
+    assert vel_on[90:].max() < 0.005
+
+
 def test_missing_and_nan_measurements_only_predict_and_are_counted():
     cfg = KalmanConfig()
     s = predict.update(predict.init(cfg), jnp.array([0.1, 0.2, 0.0]), True, 1 / 30)
@@ -120,3 +156,5 @@ def test_vmaps_over_episodes():
 def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match="sigma_pos"):
         KalmanConfig(sigma_pos=-1.0)
+    with pytest.raises(ValueError, match="maneuver_nis"):
+        KalmanConfig(maneuver_nis=-1.0)

@@ -1,0 +1,82 @@
+"""Where a closed-loop trial touches the bin: the task mode, the robot part and the bin's motion at the first contact.
+
+Runs trials of one sweep cell on the C MuJoCo back end (full preset) and, at each trial's first collision tick
+(`sim.Metrics.t_collision`: a robot capsule's signed distance to a bin wall, the table, pedestal or conveyor below
+`collision_tol`), records the commanded task mode, whether an object was attached, the robot geom and the box it
+met, the bin's true velocity (a push is a step in it), and the planner's own smallest sphere-bin distance along its
+plan (`DBPFCommand.d_dynamic`, computed on the *estimated* bin). d_dynamic > 0 at a real contact means the
+estimate or the tracking was off, not the plan.
+
+    python benchmarks/collision_trace.py --config table2 --cell 5 --trials 9,76,2,12 --out benchmarks/results/cpu
+"""
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import _track
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _track.add_args(ap)
+    ap.add_argument("--out", required=True, help="folder for collision_trace_cpu.json")
+    a = ap.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+
+    from dbpf_jax import sim, task
+
+    cfg, cell, trials, ep = _track.episodes(a)
+    p = ep.env.params
+    rg, bg = np.array(p.ids["robot_geoms"]), np.array(p.ids["bin_geoms"])
+    size = np.asarray(p.mx.geom_size)[rg]
+    half = np.where(np.asarray(p.mx.geom_type)[rg] == 3, size[:, 1], 0.0)  # capsules; spheres have none
+
+    @jax.jit
+    def distances(gx, gm):  # (robot capsules, boxes) signed distances, as sim.robot_env_distance before its min
+        ax = gm[rg][:, :, 2]
+        return sim.capsule_box_distance(gx[rg] - ax * half[:, None], gx[rg] + ax * half[:, None], size[:, 0],
+                                        jnp.concatenate([gx[bg], p.box_c]), jnp.concatenate([gm[bg], p.box_R]),
+                                        jnp.concatenate([p.mx.geom_size[bg], p.box_h]))
+
+    first, d_min = {}, np.full(len(trials), np.inf)
+
+    def on_tick(k, state, cmd, depth):
+        coll = np.asarray(state.tick.metrics.collision)
+        for i, (model, d) in enumerate(zip(state.models, state.datas)):
+            dist = np.asarray(distances(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat.reshape(-1, 3, 3))))
+            d_min[i] = min(d_min[i], float(dist.min()))
+            if coll[i] and i not in first:
+                gi, bi = np.unravel_index(np.argmin(dist), dist.shape)
+                box = (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(bg[bi])) or f"bin geom {bi}"
+                       if bi < len(bg) else f"static box {bi - len(bg)}")
+                first[i] = dict(t=round(k * ep.dt, 3), mode=task.Mode(int(np.asarray(cmd.mode)[i])).name,
+                                attached=bool(np.asarray(state.tick.attached)[i] >= 0),
+                                robot_geom=mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(rg[gi]))
+                                or f"robot geom {gi}", box=box, depth_mm=round(float(-dist.min() * 1e3), 2),
+                                v_bin_cm_s=[round(float(v) * 100, 2) for v in d.qvel[np.asarray(p.ids["bin_dof"])]],
+                                d_dynamic_mm=round(float(np.asarray(cmd.d_dynamic)[i] * 1e3), 2))
+
+    t0 = time.perf_counter()
+    res = _track.run(a, cfg, cell, ep, trials, on_tick)
+    rows = []
+    for i, (t, r) in enumerate(zip(trials, res)):
+        rows.append(dict(trial=t, success=bool(r.success), failure=r.failure, collision=bool(r.collision),
+                         min_env_dist_mm=float(d_min[i] * 1e3), first_contact=first.get(i)))
+        print(json.dumps(rows[-1]), flush=True)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = dict(config=a.config, cell=cell.key, method=a.method, backend="cpu", device="cpu",
+                  wall_s=round(time.perf_counter() - t0, 1), trials=rows)
+    (out / "collision_trace_cpu.json").write_text(json.dumps(result, indent=1))
+    print(f"wrote {out / 'collision_trace_cpu.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
