@@ -73,6 +73,7 @@ def main():
     ap.add_argument("--variant", action="append", required=True, help="'base' or 'path=value,...' (repeat)")
     ap.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
     ap.add_argument("--quality", choices=("full", "fast"), default="full")
+    ap.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax", help="MJX implementation (--backend mjx)")
     ap.add_argument("--out", default="benchmarks/results")
     a = ap.parse_args()
 
@@ -88,9 +89,10 @@ def main():
         raise SystemExit(f"--cell: allowed 0..{len(cfg.cells) - 1}; got {a.cell}")
     cell = cfg.cells[a.cell]
     seeds = [cfg.trial_seed(cell, a.method, i) for i in range(a.trials)]
-    base = loop.LoopConfig.quality(a.quality)
+    base = dataclasses.replace(loop.LoopConfig.quality(a.quality), mjx_impl=a.mjx_impl)
     variants = [(v, dataclasses.replace(base, agent=apply_overrides(base.agent, v))) for v in a.variant]
-    out = dict(config=a.config, cell=cell.label(), method=a.method, trials=a.trials, backend=a.backend,
+    backend = a.backend if a.backend == "cpu" else f"mjx-{a.mjx_impl}"
+    out = dict(config=a.config, cell=cell.label(), method=a.method, trials=a.trials, backend=backend,
                device=str(jax.devices()[0].device_kind), variants=[])
     for name, lc in variants:
         t0 = time.perf_counter()
@@ -109,14 +111,15 @@ def main():
                    collisions=sum(bool(r.collision) for r in res),
                    total_time_mean=float(np.mean([r.total_time for r in res if r.success])) if k else None,
                    failures={f: sum(r.failure == f for r in res) for f in sorted({r.failure for r in res}) if f},
-                   setup_s=round(t1 - t0, 1), run_s=round(t2 - t1, 1), outcomes=ok)
+                   setup_s=round(t1 - t0, 1), run_s=round(t2 - t1, 1), outcomes=ok,
+                   collided=[bool(r.collision) for r in res])
         if out["variants"]:
             ref = out["variants"][0]["outcomes"]
             b = sum(x and not y for x, y in zip(ref, ok))
             c = sum(y and not x for x, y in zip(ref, ok))
             row["vs_first"] = dict(first_only=b, this_only=c, mcnemar_p=mcnemar_p(b, c))
         out["variants"].append(row)
-        print(json.dumps({k: v for k, v in row.items() if k != "outcomes"}), flush=True)
+        print(json.dumps({k: v for k, v in row.items() if k not in ("outcomes", "collided")}), flush=True)
     dest = Path(a.out)
     dest.mkdir(parents=True, exist_ok=True)
     path = dest / f"agent_ab_{a.config}_{a.backend}.json"

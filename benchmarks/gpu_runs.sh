@@ -79,7 +79,7 @@ for stage in "$@"; do
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
     ab)
-      python3 benchmarks/agent_ab.py --backend mjx --trials "${AB_TRIALS:-100}" --out "$OUT" \
+      python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" --trials "${AB_TRIALS:-100}" --out "$OUT" \
         ${AB_ARGS:---variant base --variant perception.n_focus=0} 2>&1 | grep -v -i warp | tail -8 ;;
     profile)
       python3 benchmarks/loop_profile.py --full --out "$OUT" 2>&1 | grep -v warp | tail -12 ;;
