@@ -18,7 +18,7 @@
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
-# JAX implementation's physics throughput, and about 2x its closed-loop rate at 100-300 episodes), else on JAX;
+# JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
 # MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf".
 # Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
 # a batch takes about as long at 100 episodes as at 300, so size batches to the call: on Warp a batch of 300 takes
