@@ -34,15 +34,7 @@ def main(argv=None) -> int:
     cfg, cell, trials, ep = _track.episodes(a)
     p = ep.env.params
     rg, bg = np.array(p.ids["robot_geoms"]), np.array(p.ids["bin_geoms"])
-    size = np.asarray(p.mx.geom_size)[rg]
-    half = np.where(np.asarray(p.mx.geom_type)[rg] == 3, size[:, 1], 0.0)  # capsules; spheres have none
-
-    @jax.jit
-    def distances(gx, gm):  # (robot capsules, boxes) signed distances, as sim.robot_env_distance before its min
-        ax = gm[rg][:, :, 2]
-        return sim.capsule_box_distance(gx[rg] - ax * half[:, None], gx[rg] + ax * half[:, None], size[:, 0],
-                                        jnp.concatenate([gx[bg], p.box_c]), jnp.concatenate([gm[bg], p.box_R]),
-                                        jnp.concatenate([p.mx.geom_size[bg], p.box_h]))
+    distances = jax.jit(lambda gx, gm: sim.robot_env_distances(p, gx, gm))  # (robot capsules, boxes)
 
     first, d_min = {}, np.full(len(trials), np.inf)
 

@@ -26,7 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 from _timing import timed  # noqa: E402
 from dbpf_jax import agent, loop, sensors, sim, task  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
-from dbpf_jax.loop_mjx import _camera_pose, _kinematics  # noqa: E402
+from dbpf_jax.loop_mjx import _kinematics, wrist_depth  # noqa: E402
 
 
 def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
@@ -43,9 +43,7 @@ def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
     env_step = jax.jit(jax.vmap(lambda s, c: sim.step(p, s, c)))
 
     def depth_one(s):
-        d = _kinematics(p.mx, s.data)
-        T = _camera_pose(d.cam_xpos[wrist], d.cam_xmat[wrist])
-        return sensors.depth_image_mjx(p.mx, d, T, cfg.intr, bodyexclude=int(ep.flange_body))
+        return wrist_depth(p.mx, s.data, wrist, int(ep.flange_body), cfg.intr)
 
     def marker_one(s):
         d = _kinematics(p.mx, s.data)

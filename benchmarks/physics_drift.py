@@ -8,6 +8,7 @@ cell on both back ends, from the sweep's reset keys.
     python benchmarks/physics_drift.py --out benchmarks/results/cpu     (runs Warp on the CPU; a GPU works too)
 """
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -27,8 +28,7 @@ def main(argv=None) -> int:
 
     from env_throughput import SCENARIO, _hold
 
-    from dbpf_jax import experiments, loop, sensors, sim
-    from dbpf_jax.loop_mjx import _camera_pose, _kinematics
+    from dbpf_jax import experiments, loop, loop_mjx, sensors, sim
 
     B, ticks = a.batch, a.ticks
     keys = jax.random.split(jax.random.PRNGKey(7), B)
@@ -61,14 +61,11 @@ def main(argv=None) -> int:
     cell = cfg.cells[0]
     lc = loop.LoopConfig.quality("full")
     ep_c = loop.Episodes(cell, "cpu", lc)
-    ep_w = loop.Episodes(cell, "mjx", loop.dataclasses.replace(lc, mjx_impl="warp"))
+    ep_w = loop.Episodes(cell, "mjx", dataclasses.replace(lc, mjx_impl="warp"))
     pw, intr = ep_w.env.params, lc.agent.intr
 
-    @jax.jit
-    def first_depth(k_env):
-        d = _kinematics(pw.mx, sim.reset(pw, k_env, 1).data)
-        Tc = _camera_pose(d.cam_xpos[ep_w.wrist_cam], d.cam_xmat[ep_w.wrist_cam])
-        return sensors.depth_image_mjx(pw.mx, d, Tc, intr, bodyexclude=int(ep_w.flange_body))
+    first_depth = jax.jit(lambda k_env: loop_mjx.wrist_depth(pw.mx, sim.reset(pw, k_env, 1).data,
+                                                             int(ep_w.wrist_cam), int(ep_w.flange_body), intr))
 
     depth = []
     for t in range(3):

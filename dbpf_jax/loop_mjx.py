@@ -59,6 +59,13 @@ def _fixed_cameras(mx, d):
     return d.replace(cam_xpos=pos, cam_xmat=(xmat @ R_cam).reshape(d.cam_xmat.shape))
 
 
+def wrist_depth(mx, data, wrist_cam: int, flange_body: int, intr) -> jax.Array:
+    """Clean wrist depth image (H, W) of MJX data as the loop renders it (kinematics brought up to qpos first)."""
+    d = _kinematics(mx, data)
+    T_world_camera = _camera_pose(d.cam_xpos[wrist_cam], d.cam_xmat[wrist_cam])
+    return sensors.depth_image_mjx(mx, d, T_world_camera, intr, bodyexclude=flange_body)
+
+
 def _tick_tables(ep: Episodes) -> tuple[np.ndarray, np.ndarray]:
     """(n_ticks,) float32 episode time and (n_ticks,) bool marker-frame flags, computed as run_cpu does."""
     t = jnp.asarray(np.arange(ep.n_ticks) * ep.dt)  # k * dt in float64, then float32 like jnp.asarray(k * dt)
@@ -114,9 +121,7 @@ def _make_fns(ep: Episodes, record: bool):
         depth_tick = k % cfg.depth_every == 0
 
         def depth_frame(_):
-            d = _kinematics(p.mx, es.data)
-            T_world_camera = _camera_pose(d.cam_xpos[wrist_cam], d.cam_xmat[wrist_cam])
-            clean = sensors.depth_image_mjx(p.mx, d, T_world_camera, intr, bodyexclude=flange_body)
+            clean = wrist_depth(p.mx, es.data, wrist_cam, flange_body, intr)
             return sensors.add_depth_noise(clean, jax.random.fold_in(c["k_sens"], DEPTH_KEY_OFFSET + k), intr)
 
         # Off depth ticks the controller does not read the image (its perception branch is skipped).

@@ -265,6 +265,12 @@ def capsule_box_distance(a, b, r, c, R, h, iters: int = 24) -> jax.Array:
 def robot_env_distance(p: Params, geom_xpos, geom_xmat) -> jax.Array:
     """Smallest signed distance (scalar, m) between the robot's capsules (arm, camera housing, tool, cup) and
     the bin walls plus the static cuboids (pedestal, table, conveyor). geom_xpos (G, 3), geom_xmat (G, 3, 3)."""
+    return jnp.min(robot_env_distances(p, geom_xpos, geom_xmat))
+
+
+def robot_env_distances(p: Params, geom_xpos, geom_xmat) -> jax.Array:
+    """The pairs behind robot_env_distance: (C, B) signed distances of the robot capsules ids["robot_geoms"] to
+    the bin geoms ids["bin_geoms"] followed by the static cuboids (box_c)."""
     rg = np.array(p.ids["robot_geoms"])
     bg = np.array(p.ids["bin_geoms"])
     size = p.mx.geom_size[rg]  # (C, 3): capsule radius, half length; sphere radius
@@ -275,7 +281,7 @@ def robot_env_distance(p: Params, geom_xpos, geom_xmat) -> jax.Array:
     c = jnp.concatenate([geom_xpos[bg], p.box_c])
     R = jnp.concatenate([geom_xmat[bg], p.box_R])
     h = jnp.concatenate([p.mx.geom_size[bg], p.box_h])
-    return jnp.min(capsule_box_distance(a, b, size[:, 0], c, R, h))
+    return capsule_box_distance(a, b, size[:, 0], c, R, h)
 
 
 def _quat_conj(q):
