@@ -83,6 +83,7 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="*", help="override the batch sizes")
     ap.add_argument("--chunks", type=int, default=None, help="timed chunks of chunk_ticks ticks (default 4 / 1)")
     ap.add_argument("--chunk-ticks", type=int, default=None, help="ticks per jitted call (default 50 / 5)")
+    ap.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax", help="MJX's JAX or Warp implementation")
     ap.add_argument("--out", type=Path, help="directory for closed_loop.json")
     a = ap.parse_args(argv)
     if a.full:
@@ -91,7 +92,7 @@ def main(argv=None):
     else:
         cell, lc = Cell("middle", 1, "cluttered", "constant", 0.08), loop.LoopConfig.quality("fast")
         batches, chunks, chunk_ticks = a.batches or [1, 2], a.chunks or 1, a.chunk_ticks or 5
-    lc = dataclasses.replace(lc, chunk_ticks=chunk_ticks)
+    lc = dataclasses.replace(lc, chunk_ticks=chunk_ticks, mjx_impl=a.mjx_impl)
     t0 = time.perf_counter()
     ep = loop.Episodes(cell, "mjx", lc)
     t_build = time.perf_counter() - t0
@@ -100,7 +101,7 @@ def main(argv=None):
     c = lc.agent
     res = dict(benchmark="closed_loop", device=f"{dev.platform}:{dev.device_kind}", n_devices=len(jax.devices()),
                host=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
-               load_avg=os.getloadavg(), full=a.full, cell=dataclasses.asdict(cell),
+               load_avg=os.getloadavg(), full=a.full, mjx_impl=a.mjx_impl, cell=dataclasses.asdict(cell),
                camera=[c.intr.width, c.intr.height], mppi_samples=c.controller.mppi.num_samples,
                mppi_horizon=c.controller.mppi.horizon, build_s=t_build, rows=rows)
     if a.out:

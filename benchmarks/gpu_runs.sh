@@ -19,7 +19,8 @@
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
-# MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf".
+# MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf"; MAX_TRIALS=N runs
+# at most N pending trials (whole batches: size it so they end inside the call); TABLE2_STEM names table2's database.
 # Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
 # a batch takes about as long at 100 episodes as at 300, so size batches to the call: on Warp a batch of 300 takes
 # 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
@@ -49,7 +50,7 @@ sweep() {  # name db-stem [extra sweep args]
   local name=$1 stem=$2; shift 2
   [ -f ".gpu/results/$stem.sqlite" ] && cp ".gpu/results/$stem.sqlite" "$OUT/$stem.sqlite"
   /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
-    --no-progress --mjx-impl "$(mjx_impl)" "$@" \
+    --no-progress --mjx-impl "$(mjx_impl)" ${MAX_TRIALS:+--max-trials $MAX_TRIALS} "$@" \
     2> >(grep -v -i -E "warp|^\s+(Average|Page size|Swaps|File system|Socket|Signals|Minor|Major|Voluntary|Involuntary|Percent|System time|User time|Command|Exit status)" >&2)
   python3 -m dbpf_jax.cli report "$OUT/$stem.sqlite" --plots "$OUT/$stem.png" --out "$OUT/$stem.md" || true
 }
@@ -72,7 +73,7 @@ for stage in "$@"; do
     table1)
       sweep table1 table1_gpu ${SWEEP_ARGS:-} ;;
     table2)
-      sweep "${TABLE2_CONFIG:-table2}" table2_gpu --methods dbpf ${SWEEP_ARGS:-} ;;
+      sweep "${TABLE2_CONFIG:-table2}" "${TABLE2_STEM:-table2_gpu}" --methods dbpf ${SWEEP_ARGS:-} ;;
     table3)
       sweep table3 table3_gpu ${SWEEP_ARGS:-} ;;
     bench)
@@ -81,8 +82,10 @@ for stage in "$@"; do
     ab)
       python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" --trials "${AB_TRIALS:-100}" --out "$OUT" \
         ${AB_ARGS:---variant base --variant perception.n_focus=0} 2>&1 | grep -v -i warp | tail -8 ;;
-    profile)
-      python3 benchmarks/loop_profile.py --full --out "$OUT" 2>&1 | grep -v warp | tail -12 ;;
+    profile)  # the parts of one tick apart, then the whole loop's chunk at LOOP_BATCHES episodes
+      python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" --out "$OUT" 2>&1 | grep -v -i warp | tail -12
+      python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} --chunks 2 \
+        --out "$OUT" 2>&1 | grep -v -i warp | tail -6 ;;
     stability)
       python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
       JAX_ENABLE_X64=1 python3 benchmarks/mjx_stability.py --out "$OUT" --variants base \

@@ -7,11 +7,13 @@ rate: env and controller every tick (50 Hz), marker 30 Hz, depth and perception 
 
     python benchmarks/loop_profile.py --out DIR                 # CPU: batch 2, fast preset, 1 object
     python benchmarks/loop_profile.py --out DIR --full          # GPU: batch 500, full preset, 11 objects
+    python benchmarks/loop_profile.py --out DIR --full --mjx-impl warp    # the same on MuJoCo Warp
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -84,6 +86,7 @@ def main(argv=None):
     ap.add_argument("--full", action="store_true", help="GPU sizes: batch 500, full preset, 11 objects")
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--reps", type=int, default=None)
+    ap.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax", help="MJX's JAX or Warp implementation")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     if a.full:
@@ -91,7 +94,8 @@ def main(argv=None):
     else:
         cell, lc, B, reps = Cell("middle", 1, "cluttered", "constant", 0.08), loop.LoopConfig.quality("fast"), 2, 2
     B, reps = a.batch or B, a.reps or reps
-    out = profile(loop.Episodes(cell, "mjx", lc), B, reps)
+    lc = dataclasses.replace(lc, mjx_impl=a.mjx_impl)
+    out = dict(profile(loop.Episodes(cell, "mjx", lc), B, reps), mjx_impl=a.mjx_impl)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "loop_profile.json").write_text(json.dumps(out, indent=1))
     print(json.dumps({k: v for k, v in out.items() if k != "rows"}))

@@ -41,3 +41,13 @@ def test_interrupted_sweep_resumes(tmp_path):
     # paired seeds: both methods see the same seeds for the same cell and trial
     by = {(r["cell"], r["trial"], r["method"]): r["seed"] for r in rows}
     assert all(by[(c, t, "dbpf")] == by[(c, t, "dbpf-no-rs")] for c, t, m in by)
+
+
+def test_max_trials_runs_a_prefix_and_the_rest_follows(tmp_path):
+    cfg = parse_config({"scenario": {"objects": [1, 5]}, "method": {"name": ["dbpf"]}, "run": {"trials": 4}})
+    db = str(tmp_path / "r.sqlite")
+    first = Recorder()
+    assert run_sweep(cfg, db, first, batch=4, backend="test", device="cpu", progress=False, max_trials=4)["ran"] == 4
+    assert len(first.calls) == 1  # one whole batch, the first cell's
+    out = run_sweep(cfg, db, Recorder(), batch=4, backend="test", device="cpu", progress=False)
+    assert (out["ran"], out["skipped"]) == (4, 4)

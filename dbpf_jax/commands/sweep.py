@@ -17,6 +17,9 @@ def add_arguments(p):
                    help="controller preset: the paper's settings, or a small one (low resolution, small K) for tests")
     p.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax",
                    help="MJX back end: MJX's JAX implementation or MuJoCo Warp (needs warp-lang; CUDA GPU or CPU)")
+    p.add_argument("--max-trials", type=int, default=None,
+                   help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
+                        "call; the rest follow into the same database)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -36,6 +39,8 @@ def main(args) -> int:
         if not want or bad:
             raise SystemExit(f"--methods: allowed a comma-separated subset of {list(cfg.methods)}; got {args.methods!r}")
         cfg = dataclasses.replace(cfg, methods=tuple(m for m in cfg.methods if m in want))
+    if args.max_trials is not None and args.max_trials < 1:
+        raise SystemExit(f"--max-trials: allowed an integer >= 1; got {args.max_trials}")
     from dbpf_jax.loop import make_batch_runner
 
     runner, backend, device, batch = make_batch_runner(cfg, backend=args.backend, batch=args.batch,
@@ -45,7 +50,7 @@ def main(args) -> int:
     from dbpf_jax.sweep import run_sweep
 
     out = run_sweep(cfg, args.db, runner, batch=batch, backend=backend, device=device,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, max_trials=args.max_trials)
     print(f"{cfg.name}: ran {out['ran']} trials ({out['skipped']} already done) in {out['wall_s']:.1f} s on "
           f"{device} ({backend}, batch {batch}); peak host memory {out['peak_host_mb']:.0f} MB"
           + (f", peak device memory {out['peak_device_mb']:.0f} MB" if out["peak_device_mb"] else ""))
