@@ -83,9 +83,11 @@ for stage in "$@"; do
       python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" --trials "${AB_TRIALS:-100}" --out "$OUT" \
         ${AB_ARGS:---variant base --variant perception.n_focus=0} 2>&1 | grep -v -i warp | tail -8 ;;
     profile)  # the parts of one tick apart, then the whole loop's chunk at LOOP_BATCHES episodes
-      python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" --out "$OUT" 2>&1 | grep -v -i warp | tail -12
+      # (rows go to $OUT/profile.log as they are measured, so a call cut by its time limit keeps them)
+      python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" --out "$OUT" > "$OUT/profile.log" 2>&1
       python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} --chunks 2 \
-        --out "$OUT" 2>&1 | grep -v -i warp | tail -6 ;;
+        --out "$OUT" >> "$OUT/profile.log" 2>&1
+      grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;
     stability)
       python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
       JAX_ENABLE_X64=1 python3 benchmarks/mjx_stability.py --out "$OUT" --variants base \
