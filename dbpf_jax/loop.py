@@ -256,6 +256,10 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
                                   for k in ("n_points", "m_tam", "found", "s_opt")} if hasattr(astate, "perception")
                                  else {}),
                               **({"s_prev": np.asarray(astate.task.s_prev).copy()} if hasattr(astate, "task")
+                                 else {}),
+                              has_marker=has_marker.copy(),
+                              **({"kf_x": np.asarray(astate.kf.x).copy(),
+                                  "n_maneuvers": np.asarray(astate.kf.n_maneuvers).copy()} if hasattr(astate, "kf")
                                  else {})))
         done = np.asarray(met.success) | np.asarray(met.unstable)
         if done.all():

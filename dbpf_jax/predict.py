@@ -43,6 +43,11 @@ class KalmanConfig:
         maneuver_vel_std: on a detection the velocity's covariance grows by this std (m/s) before the fusion, so
             the filter follows the new velocity within a few frames instead of seconds (the low accel_pos that
             keeps a conveyor's v_bin smooth would otherwise lag a 15 cm/s push by ~17 mm).
+        latency: age of a measurement when it is fused (s): exposure to result. The filter's mean is the bin's
+            pose *now*; a measurement is of the pose `latency` seconds ago, so it is modelled as
+            z = p - latency * v (the constant-velocity model run backwards). Without it the estimate trails the
+            bin by v * latency: 4 mm at 6 cm/s, 13 mm during a 20 cm/s push. 1/15 s is the simulated marker's
+            delay (sensors.MarkerConfig: 2 frames at 30 Hz); on a robot, set the camera's measured delay.
     """
 
     sigma_pos: float = 0.002
@@ -54,6 +59,7 @@ class KalmanConfig:
     reset_after: float = 1.0
     maneuver_nis: float = 20.0
     maneuver_vel_std: float = 0.1
+    latency: float = 2.0 / 30.0
 
     def __post_init__(self):
         for name in ("sigma_pos", "sigma_yaw", "accel_pos", "accel_yaw", "init_vel_std", "init_yaw_rate_std",
@@ -65,6 +71,9 @@ class KalmanConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
                 raise ValueError(f"KalmanConfig.{name} must be a number >= 0 (0: no maneuver test), got {v!r}")
+        if not (isinstance(self.latency, (int, float)) and 0 <= self.latency <= self.reset_after):
+            raise ValueError(f"KalmanConfig.latency must be a number in [0, reset_after={self.reset_after}] s, "
+                             f"got {self.latency!r}")
 
 
 @flax.struct.dataclass
@@ -112,18 +121,25 @@ def transition(dt: jax.Array, cfg: KalmanConfig) -> tuple[jax.Array, jax.Array]:
     return F, Q
 
 
+def measurement_matrix(cfg: KalmanConfig) -> jax.Array:
+    """H (3, 6): a measurement of the pose `cfg.latency` seconds ago, z = p - latency * v."""
+    return jnp.hstack([jnp.eye(3), -cfg.latency * jnp.eye(3)])
+
+
 def _reset(state: KFState, z: jax.Array) -> KFState:
+    # the prior at the measurement's time (pose z, velocity 0 +- init_vel_std) carried forward by the latency
     c = state.cfg
-    P = jnp.diag(jnp.array([c.sigma_pos**2, c.sigma_pos**2, c.sigma_yaw**2,
-                            c.init_vel_std**2, c.init_vel_std**2, c.init_yaw_rate_std**2]))
-    return state.replace(x=jnp.concatenate([z, jnp.zeros(3)]), P=P)
+    P0 = jnp.diag(jnp.array([c.sigma_pos**2, c.sigma_pos**2, c.sigma_yaw**2,
+                             c.init_vel_std**2, c.init_vel_std**2, c.init_yaw_rate_std**2]))
+    J, _ = transition(jnp.asarray(c.latency), c)
+    return state.replace(x=jnp.concatenate([z, jnp.zeros(3)]), P=J @ P0 @ J.T)
 
 
 def _fuse(state: KFState, z: jax.Array) -> KFState:
     c = state.cfg
     R = jnp.diag(jnp.array([c.sigma_pos**2, c.sigma_pos**2, c.sigma_yaw**2]))
-    H = jnp.eye(3, 6)
-    innov = z - state.x[:3]
+    H = measurement_matrix(c)
+    innov = z - H @ state.x
     innov = innov.at[2].set(wrap_angle(innov[2]))
     S = H @ state.P @ H.T + R  # (3, 3)
     K = jnp.linalg.solve(S, H @ state.P).T  # (6, 3), P symmetric
@@ -138,14 +154,15 @@ def update(state: KFState, z: jax.Array, has_measurement: jax.Array, dt: jax.Arr
 
     Args:
         state: filter state.
-        z: (3,) measured planar bin pose (x, y, yaw) in the world frame; ignored without a measurement.
+        z: (3,) measured planar bin pose (x, y, yaw) in the world frame, exposed `cfg.latency` seconds before
+            this call; ignored without a measurement.
         has_measurement: () bool, the marker was detected this tick. A flagged measurement with NaN/inf
             entries is rejected and counted in n_bad.
         dt: () time since the previous call (s).
 
     Returns:
         The new state. The first good measurement, and the first after `reset_after` seconds without one,
-        resets the mean to (z, 0) with the prior covariance.
+        resets the mean to (z, 0) with the prior covariance (carried forward by the latency).
     """
     z = jnp.asarray(z, jnp.float32)
     finite = jnp.all(jnp.isfinite(z))
@@ -158,13 +175,16 @@ def update(state: KFState, z: jax.Array, has_measurement: jax.Array, dt: jax.Arr
     x_pred = F @ state.x
     P_pred = F @ state.P @ F.T + Q
     # maneuver test: the predicted position innovation against its covariance. On a detection the velocity's
-    # covariance grows at the previous time, so F carries it into the position-velocity cross terms that let
-    # this measurement correct the velocity at once.
-    e = z[:2] - x_pred[:2]
-    S_xy = P_pred[:2, :2] + c.sigma_pos**2 * jnp.eye(2)
+    # covariance grows one step before the measurement's exposure (dt + latency ago), so the transition carries it
+    # into the position-velocity cross terms that let this measurement correct the velocity at once (placed after
+    # the exposure, the change could not have moved the measured pose, and the fusion would reverse the velocity).
+    H = measurement_matrix(c)[:2]
+    e = z[:2] - H @ x_pred
+    S_xy = H @ P_pred @ H.T + c.sigma_pos**2 * jnp.eye(2)
     nis = e @ jnp.linalg.solve(S_xy, e)
     maneuver = good & state.initialized & (c.maneuver_nis > 0) & (nis > c.maneuver_nis)
-    bump = F @ jnp.diag(jnp.array([0.0, 0.0, 0.0, 1.0, 1.0, 0.0]) * c.maneuver_vel_std**2) @ F.T
+    F_b, _ = transition(dt + c.latency, c)
+    bump = F_b @ jnp.diag(jnp.array([0.0, 0.0, 0.0, 1.0, 1.0, 0.0]) * c.maneuver_vel_std**2) @ F_b.T
     P_pred = P_pred + jnp.where(maneuver, bump, 0.0)
     pred = state.replace(x=x_pred.at[2].set(wrap_angle(x_pred[2])), P=P_pred)
     pred = jax.tree.map(lambda a, b: jnp.where(state.initialized, a, b), pred, state)  # no motion before seen

@@ -10,13 +10,14 @@ from dbpf_jax.predict import KalmanConfig
 
 
 def _np_filter(zs, has, dts, cfg: KalmanConfig):
-    """Textbook constant-velocity KF in NumPy (float64), same model as dbpf_jax.predict: on a measurement whose
-    predicted position innovation has NIS > maneuver_nis, the previous velocity covariance grows by
-    maneuver_vel_std^2 before the prediction."""
+    """Textbook constant-velocity KF in NumPy (float64), same model as dbpf_jax.predict: a measurement is of the
+    pose cfg.latency seconds ago (H = [I, -latency I]); on a measurement whose predicted innovation has
+    NIS > maneuver_nis, the velocity covariance one step before the exposure grows by maneuver_vel_std^2."""
     x, P, init, since = np.zeros(6), np.eye(6), False, np.inf
     R = np.diag([cfg.sigma_pos**2, cfg.sigma_pos**2, cfg.sigma_yaw**2])
     q = np.diag([cfg.accel_pos, cfg.accel_pos, cfg.accel_yaw])
-    H = np.hstack([np.eye(3), np.zeros((3, 3))])
+    H = np.hstack([np.eye(3), -cfg.latency * np.eye(3)])
+    J = np.block([[np.eye(3), cfg.latency * np.eye(3)], [np.zeros((3, 3)), np.eye(3)]])
     out = []
     for z, h, dt in zip(zs, has, dts):
         since += dt
@@ -24,18 +25,19 @@ def _np_filter(zs, has, dts, cfg: KalmanConfig):
             F = np.eye(6)
             F[:3, 3:] = dt * np.eye(3)
             Q = np.block([[dt**3 / 3 * q, dt**2 / 2 * q], [dt**2 / 2 * q, dt * q]])
-            if h and since <= cfg.reset_after and cfg.maneuver_nis > 0:
-                Pp = (F @ P @ F.T + Q)[:2, :2] + cfg.sigma_pos**2 * np.eye(2)
-                e = z[:2] - (F @ x)[:2]
-                if e @ np.linalg.inv(Pp) @ e > cfg.maneuver_nis:
-                    P = P + np.diag([0, 0, 0, 1, 1, 0]) * cfg.maneuver_vel_std**2
             x = F @ x
             P = F @ P @ F.T + Q
+            if h and since <= cfg.reset_after and cfg.maneuver_nis > 0:
+                e = z[:2] - (H @ x)[:2]
+                if e @ np.linalg.inv((H @ P @ H.T)[:2, :2] + cfg.sigma_pos**2 * np.eye(2)) @ e > cfg.maneuver_nis:
+                    Fb = np.eye(6)  # the velocity change placed one step before the exposure, carried to now
+                    Fb[:3, 3:] = (dt + cfg.latency) * np.eye(3)
+                    P = P + Fb @ np.diag([0, 0, 0, 1, 1, 0]) * cfg.maneuver_vel_std**2 @ Fb.T
         if h:
             if not init or since > cfg.reset_after:
                 x = np.concatenate([z, np.zeros(3)])
-                P = np.diag([cfg.sigma_pos**2] * 2 + [cfg.sigma_yaw**2] + [cfg.init_vel_std**2] * 2
-                            + [cfg.init_yaw_rate_std**2])
+                P = J @ np.diag([cfg.sigma_pos**2] * 2 + [cfg.sigma_yaw**2] + [cfg.init_vel_std**2] * 2
+                                + [cfg.init_yaw_rate_std**2]) @ J.T
             else:
                 y = z - H @ x
                 y[2] = (y[2] + np.pi) % (2 * np.pi) - np.pi
@@ -90,25 +92,29 @@ def test_velocity_after_one_second_of_conveyor_motion():
     assert max(errs) < 0.005, errs
 
 
-def _push_run(cfg, v0, push, seed=0, n=600):
-    """x(t) at v0 (m/s), plus a 15 cm/s step push over 0.6-1.1 s when `push`; 2 mm noise at 30 Hz."""
+def _push_run(cfg, v0, push, seed=0, n=600, latency=KalmanConfig().latency):
+    """x(t) at v0 (m/s), plus a 15 cm/s step push over 0.6-1.1 s when `push`; measured `latency` s late with 2 mm
+    noise at 30 Hz. Returns the state and the errors of the filter's current-time position and velocity."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) / 30.0
     v = v0 + np.where(push & (t >= 0.6) & (t < 1.1), 0.15, 0.0)
     x = np.cumsum(v) / 30.0
-    zs = np.stack([x + rng.normal(0, 0.002, n), rng.normal(0, 0.002, n), np.zeros(n)], 1)
+    seen = np.interp(t - latency, t, x, left=x[0] - latency * v0)  # the pose at exposure
+    zs = np.stack([seen + rng.normal(0, 0.002, n), rng.normal(0, 0.002, n), np.zeros(n)], 1)
     s, xs = _run(zs, np.ones(n, bool), np.full(n, 1 / 30.0), cfg)
     return s, np.abs(xs[:, 0] - x), np.abs(xs[:, 3] - v), zs
 
 
 def test_maneuver_test_follows_a_push_and_leaves_a_steady_bin_alone():
-    """A 15 cm/s push (a step in the bin's velocity, as the Disturbed static scene's) lags the filter by 17 mm
-    without the maneuver test and by at most 10 mm with it; a steady 8 cm/s conveyor for 20 s triggers no
-    detection and keeps its velocity error. The NumPy reference implements the same test."""
+    """A 15 cm/s push (a step in the bin's velocity, as the Disturbed static scene's), measured 1/15 s late: over
+    the push's last 0.27 s the filter trails the bin by > 20 mm without the maneuver test and by < 6 mm with it;
+    a steady 8 cm/s conveyor for 20 s triggers no detection and keeps its velocity error. The NumPy reference
+    implements the same test."""
     on, off = KalmanConfig(), KalmanConfig(maneuver_nis=0.0)
     s_on, pos_on, _, zs = _push_run(on, 0.0, True)
     _, pos_off, _, _ = _push_run(off, 0.0, True)
-    assert pos_off[:60].max() > 0.014 and pos_on[:60].max() < 0.010, (pos_off[:60].max(), pos_on[:60].max())
+    late = slice(26, 34)  # t = 0.87 .. 1.1 s, the push from 0.6 s
+    assert pos_off[late].mean() > 0.020 and pos_on[late].mean() < 0.006, (pos_off[late].mean(), pos_on[late].mean())
     assert 1 <= int(s_on.n_maneuvers) <= 4
     ref = _np_filter(zs, np.ones(len(zs), bool), np.full(len(zs), 1 / 30.0), on)
     np.testing.assert_allclose(_run(zs, np.ones(len(zs), bool), np.full(len(zs), 1 / 30.0), on)[1], ref, atol=3e-4)
@@ -117,6 +123,24 @@ def test_maneuver_test_follows_a_push_and_leaves_a_steady_bin_alone():
     assert int(s_on.n_maneuvers) == 0
     np.testing.assert_allclose(vel_on[90:], vel_off[90:], atol=1e-6)
     assert vel_on[90:].max() < 0.005
+
+
+def test_latency_compensation_removes_the_lag_of_a_late_measurement():
+    """Measurements of the pose 1/15 s ago (the simulated marker's delay). Fused as if current, the estimate
+    trails a steady 8 cm/s bin by v * latency = 5.3 mm (closed form); modelled as z = p - latency * v, by < 1 mm.
+    During a 15 cm/s push the compensated filter trails by less than half as much."""
+    late = KalmanConfig().latency
+    naive = KalmanConfig(latency=0.0)
+    _, pos, _, _ = _push_run(KalmanConfig(), 0.08, False, latency=late)
+    _, pos_naive, _, _ = _push_run(naive, 0.08, False, latency=late)
+    assert pos[90:].mean() < 0.001, pos[90:].mean()
+    assert abs(pos_naive[90:].mean() - 0.08 * late) < 0.0005, pos_naive[90:].mean()
+    _, pos, _, _ = _push_run(KalmanConfig(), 0.0, True, latency=late)
+    _, pos_naive, _, _ = _push_run(naive, 0.0, True, latency=late)
+    assert pos[26:34].mean() < 0.5 * pos_naive[26:34].mean(), (pos[26:34].mean(), pos_naive[26:34].mean())
+    from dbpf_jax.sensors import MarkerConfig  # the default is the simulated marker's delay
+
+    assert late == pytest.approx(MarkerConfig().latency_frames / MarkerConfig().rate_hz)
 
 
 def test_missing_and_nan_measurements_only_predict_and_are_counted():
@@ -158,3 +182,5 @@ def test_config_validation_names_the_field():
         KalmanConfig(sigma_pos=-1.0)
     with pytest.raises(ValueError, match="maneuver_nis"):
         KalmanConfig(maneuver_nis=-1.0)
+    with pytest.raises(ValueError, match="latency"):
+        KalmanConfig(latency=2.0)
