@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import math
 
 import jax
@@ -26,6 +27,8 @@ from dbpf_jax import agent, collision, robot, scene, sensors, sim, task
 from dbpf_jax.experiments import BASELINES as BASELINE_METHODS
 from dbpf_jax.experiments import Cell, SweepConfig
 from dbpf_jax.sweep import TrialResult
+
+log = logging.getLogger(__name__)
 
 MAX_TIME = 20.0  # s of simulated time an episode may take
 
@@ -311,6 +314,10 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
 
         out = run_mjx(ep, list(methods), seeds, cells=list(cells))[0]
         run_batch.batch_used = max(getattr(run_batch, "batch_used", 0) or 0, ep.batch_used)
+        tm = ep.timing
+        log.info("MJX batch of %d: setup %.1f s, first chunk (compile + %d ticks) %.1f s, %d more chunks "
+                 "%.2f s each (median)", len(seeds), tm["setup_s"], lc.chunk_ticks, tm["chunk_s"][0],
+                 len(tm["chunk_s"]) - 1, float(np.median(tm["chunk_s"][1:])) if len(tm["chunk_s"]) > 1 else 0.0)
         return out
 
     def group(cell: Cell, method: str):

@@ -18,6 +18,7 @@ The episode batch is padded to a multiple of the local device count and sharded 
 from __future__ import annotations
 
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -278,6 +279,8 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
         devices: the devices the batch is sharded over (default: all local devices).
 
     The batch is run in pieces where it does not fit the device memory (`fit_batch`); `ep.batch_used` tells.
+    `ep.timing` holds the last piece's wall times: setup_s (resets, sharding, the memory fit's compiles) and chunk_s
+    (each `chunk_ticks` scan call, the first with its compile).
 
     Returns:
         (results, trace): one TrialResult per seed, and the trace ([] unless record).
@@ -306,10 +309,14 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
             trace += tr
         return results, trace
     B = len(seeds)
+    t0 = time.perf_counter()
     carry, chunk, _, (abl, dyn) = initial_carry(ep, seeds, record, devices, methods, cells)
+    jax.block_until_ready(carry)
+    ep.timing = dict(batch=B, setup_s=time.perf_counter() - t0, chunk_s=[])  # wall times of this batch's parts
     trace = []
     while True:
         k0 = int(carry[0])
+        t0 = time.perf_counter()
         carry, ys = chunk(carry, abl, dyn)
         if record:
             active, mode, q, T, q_cmd = (np.asarray(y) for y in ys)
@@ -317,7 +324,9 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
                 trace.append(dict(t=(k0 + int(j)) * ep.dt, mode=mode[j, :B], q=q[j, :B], T_target=T[j, :B],
                                   q_cmd=q_cmd[j, :B]))
         met = carry[2]["env"].tick.metrics
-        if bool(jnp.all(met.success | met.unstable)) or int(carry[0]) >= ep.n_ticks:
+        finished = bool(jnp.all(met.success | met.unstable)) or int(carry[0]) >= ep.n_ticks  # blocks on the chunk
+        ep.timing["chunk_s"].append(time.perf_counter() - t0)  # the first includes the chunk program's compile
+        if finished:
             break
     c = jax.tree_util.tree_map(lambda x: np.asarray(x)[:B], carry[2])
     return ep.results(c["env"].tick.metrics, c["mode_max"], int(carry[1])), trace

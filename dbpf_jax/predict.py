@@ -47,7 +47,11 @@ class KalmanConfig:
             pose *now*; a measurement is of the pose `latency` seconds ago, so it is modelled as
             z = p - latency * v (the constant-velocity model run backwards). Without it the estimate trails the
             bin by v * latency: 4 mm at 6 cm/s, 13 mm during a 20 cm/s push. 1/15 s is the simulated marker's
-            delay (sensors.MarkerConfig: 2 frames at 30 Hz); on a robot, set the camera's measured delay.
+            delay (sensors.MarkerConfig: 2 frames at 30 Hz); on a robot, the camera's measured delay. Off (0) by
+            default: in the closed loop it bought nothing measurable. On Disturbed static (a bin at rest between
+            pushes) the estimate's 95th-percentile error grew (11.6-13.3 mm against 9.0-11.0 mm on 5 traced
+            trials: the extrapolation v * latency overshoots each push's stop), and a paired A/B of 16 trials
+            picked 14 against 16 with 5 bin contacts against 2 (benchmarks/README.md, Closed loop).
     """
 
     sigma_pos: float = 0.002
@@ -59,7 +63,7 @@ class KalmanConfig:
     reset_after: float = 1.0
     maneuver_nis: float = 20.0
     maneuver_vel_std: float = 0.1
-    latency: float = 2.0 / 30.0
+    latency: float = 0.0
 
     def __post_init__(self):
         for name in ("sigma_pos", "sigma_yaw", "accel_pos", "accel_yaw", "init_vel_std", "init_yaw_rate_std",

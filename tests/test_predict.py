@@ -8,6 +8,8 @@ import pytest
 from dbpf_jax import predict
 from dbpf_jax.predict import KalmanConfig
 
+LATE = 2.0 / 30.0  # the simulated marker's delay (sensors.MarkerConfig: 2 frames at 30 Hz)
+
 
 def _np_filter(zs, has, dts, cfg: KalmanConfig):
     """Textbook constant-velocity KF in NumPy (float64), same model as dbpf_jax.predict: a measurement is of the
@@ -71,9 +73,10 @@ def test_matches_numpy_reference_with_gaps_and_reset():
     has[:5] = False  # not seen at first
     has[60:100] = False  # lost for 1.33 s > reset_after: the next measurement resets
     dts = np.full(n, 1 / 30.0)
-    ref = _np_filter(zs, has, dts, KalmanConfig())
-    _, xs = _run(zs, has, dts)
-    np.testing.assert_allclose(xs, ref, atol=2e-4)
+    for cfg in (KalmanConfig(), KalmanConfig(latency=LATE)):
+        ref = _np_filter(zs, has, dts, cfg)
+        _, xs = _run(zs, has, dts, cfg)
+        np.testing.assert_allclose(xs, ref, atol=2e-4)
 
 
 def test_velocity_after_one_second_of_conveyor_motion():
@@ -92,7 +95,7 @@ def test_velocity_after_one_second_of_conveyor_motion():
     assert max(errs) < 0.005, errs
 
 
-def _push_run(cfg, v0, push, seed=0, n=600, latency=KalmanConfig().latency):
+def _push_run(cfg, v0, push, seed=0, n=600, latency=LATE):
     """x(t) at v0 (m/s), plus a 15 cm/s step push over 0.6-1.1 s when `push`; measured `latency` s late with 2 mm
     noise at 30 Hz. Returns the state and the errors of the filter's current-time position and velocity."""
     rng = np.random.default_rng(seed)
@@ -110,7 +113,7 @@ def test_maneuver_test_follows_a_push_and_leaves_a_steady_bin_alone():
     the push's last 0.27 s the filter trails the bin by > 20 mm without the maneuver test and by < 6 mm with it;
     a steady 8 cm/s conveyor for 20 s triggers no detection and keeps its velocity error. The NumPy reference
     implements the same test."""
-    on, off = KalmanConfig(), KalmanConfig(maneuver_nis=0.0)
+    on, off = KalmanConfig(latency=LATE), KalmanConfig(latency=LATE, maneuver_nis=0.0)
     s_on, pos_on, _, zs = _push_run(on, 0.0, True)
     _, pos_off, _, _ = _push_run(off, 0.0, True)
     late = slice(26, 34)  # t = 0.87 .. 1.1 s, the push from 0.6 s
@@ -129,16 +132,16 @@ def test_latency_compensation_removes_the_lag_of_a_late_measurement():
     """Measurements of the pose 1/15 s ago (the simulated marker's delay). Fused as if current, the estimate
     trails a steady 8 cm/s bin by v * latency = 5.3 mm (closed form); modelled as z = p - latency * v, by < 1 mm.
     During a 15 cm/s push the compensated filter trails by less than half as much."""
-    late = KalmanConfig().latency
-    naive = KalmanConfig(latency=0.0)
-    _, pos, _, _ = _push_run(KalmanConfig(), 0.08, False, latency=late)
+    late, naive = LATE, KalmanConfig()  # the default fuses a measurement as current (latency 0)
+    assert naive.latency == 0.0
+    _, pos, _, _ = _push_run(KalmanConfig(latency=late), 0.08, False, latency=late)
     _, pos_naive, _, _ = _push_run(naive, 0.08, False, latency=late)
     assert pos[90:].mean() < 0.001, pos[90:].mean()
     assert abs(pos_naive[90:].mean() - 0.08 * late) < 0.0005, pos_naive[90:].mean()
-    _, pos, _, _ = _push_run(KalmanConfig(), 0.0, True, latency=late)
+    _, pos, _, _ = _push_run(KalmanConfig(latency=late), 0.0, True, latency=late)
     _, pos_naive, _, _ = _push_run(naive, 0.0, True, latency=late)
     assert pos[26:34].mean() < 0.5 * pos_naive[26:34].mean(), (pos[26:34].mean(), pos_naive[26:34].mean())
-    from dbpf_jax.sensors import MarkerConfig  # the default is the simulated marker's delay
+    from dbpf_jax.sensors import MarkerConfig
 
     assert late == pytest.approx(MarkerConfig().latency_frames / MarkerConfig().rate_hz)
 

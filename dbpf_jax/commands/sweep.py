@@ -25,6 +25,12 @@ def add_arguments(p):
 
 def main(args) -> int:
     import dataclasses
+    import logging
+
+    handler = logging.StreamHandler()  # the MJX batches' wall times, to stderr (dbpf_jax's loggers only)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s"))
+    logging.getLogger("dbpf_jax").addHandler(handler)
+    logging.getLogger("dbpf_jax").setLevel(logging.INFO)
 
     from dbpf_jax.experiments import load_config
 
