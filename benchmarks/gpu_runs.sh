@@ -20,7 +20,8 @@
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
 # MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf"; MAX_TRIALS=N runs
-# at most N pending trials (whole batches: size it so they end inside the call); TABLE2_STEM names table2's database.
+# at most N pending trials (whole batches: size it so they end inside the call); TABLE2_STEM names table2's database;
+# OBJECTS=11 runs only that column of table2.
 # Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
 # a batch takes about as long at 100 episodes as at 300, so size batches to the call: on Warp a batch of 300 takes
 # 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
@@ -73,7 +74,7 @@ for stage in "$@"; do
     table1)
       sweep table1 table1_gpu ${SWEEP_ARGS:-} ;;
     table2)
-      sweep "${TABLE2_CONFIG:-table2}" "${TABLE2_STEM:-table2_gpu}" --methods dbpf ${SWEEP_ARGS:-} ;;
+      sweep "${TABLE2_CONFIG:-table2}" "${TABLE2_STEM:-table2_gpu}" --methods dbpf ${OBJECTS:+--objects $OBJECTS} ${SWEEP_ARGS:-} ;;
     table3)
       sweep table3 table3_gpu ${SWEEP_ARGS:-} ;;
     bench)

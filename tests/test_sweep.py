@@ -51,3 +51,12 @@ def test_max_trials_runs_a_prefix_and_the_rest_follows(tmp_path):
     assert len(first.calls) == 1  # one whole batch, the first cell's
     out = run_sweep(cfg, db, Recorder(), batch=4, backend="test", device="cpu", progress=False)
     assert (out["ran"], out["skipped"]) == (4, 4)
+
+
+def test_sweep_cli_names_a_bad_filter():
+    from dbpf_jax.cli import main as dbpf
+
+    with pytest.raises(SystemExit, match=r"--objects: allowed a comma-separated subset of \[1, 5, 11\]"):
+        dbpf(["sweep", "table2", "--db", "unused.sqlite", "--objects", "7"])
+    with pytest.raises(SystemExit, match="--max-trials"):
+        dbpf(["sweep", "table2", "--db", "unused.sqlite", "--max-trials", "0"])

@@ -12,6 +12,9 @@ def add_arguments(p):
     p.add_argument("--methods", default=None,
                    help="comma-separated subset of the config's method.name to run now (the rest can follow later "
                         "into the same database)")
+    p.add_argument("--objects", default=None,
+                   help="comma-separated object counts: run only the config's cells with these (same seeds as the "
+                        "whole grid; e.g. one column of Table II)")
     p.add_argument("--batch", type=int, default=None, help="episodes a batch (default: fit the device memory)")
     p.add_argument("--quality", choices=("full", "fast"), default="full",
                    help="controller preset: the paper's settings, or a small one (low resolution, small K) for tests")
@@ -45,6 +48,15 @@ def main(args) -> int:
         if not want or bad:
             raise SystemExit(f"--methods: allowed a comma-separated subset of {list(cfg.methods)}; got {args.methods!r}")
         cfg = dataclasses.replace(cfg, methods=tuple(m for m in cfg.methods if m in want))
+    if args.objects is not None:
+        counts = sorted({c.objects for c in cfg.cells})
+        try:
+            want_n = {int(x) for x in args.objects.split(",") if x.strip()}
+        except ValueError:
+            want_n = set()
+        if not want_n or not want_n <= set(counts):
+            raise SystemExit(f"--objects: allowed a comma-separated subset of {counts}; got {args.objects!r}")
+        cfg = dataclasses.replace(cfg, cells=tuple(c for c in cfg.cells if c.objects in want_n))
     if args.max_trials is not None and args.max_trials < 1:
         raise SystemExit(f"--max-trials: allowed an integer >= 1; got {args.max_trials}")
     from dbpf_jax.loop import make_batch_runner
