@@ -25,7 +25,10 @@
 # Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
 # a batch takes about as long at 100 episodes as at 300, so size batches to the call: on Warp a batch of 300 takes
 # 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
-# compiles its kernels for minutes; later calls on the same machine reuse its kernel cache.
+# compiles its kernels for minutes; later calls on the same machine reuse its kernel cache. Measured on a fresh H200:
+# 122 s of Warp kernel compile inside the first batch of 300 (288 s in all), so a fresh machine needs about 450 s
+# of device time for one batch (start, the two warp calls, the batch). A refused start cost 180-195 s of device
+# time each, three times in one session: ask `status` and wait out its none_now line rather than retrying.
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl; ../shared/device/wheels.sh),
 # .gpu (panda_description from example-robot-data, and results/*.sqlite of an earlier, interrupted call: the
