@@ -21,7 +21,7 @@
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
 # MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf"; MAX_TRIALS=N runs
 # at most N pending trials (whole batches: size it so they end inside the call); TABLE2_STEM names table2's database;
-# OBJECTS=11 runs only that column of table2.
+# OBJECTS=11 runs only that column of table2; SHARDS=N splits a sweep's scene groups over N processes on the GPU.
 # Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
 # a batch takes about as long at 100 episodes as at 300, so size batches to the call: on Warp a batch of 300 takes
 # 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
@@ -50,12 +50,21 @@ mjx_impl() {  # warp where warp-lang imports (the warp stage installs it), unles
   else echo jax; fi
 }
 
-sweep() {  # name db-stem [extra sweep args]
+sweep() {  # name db-stem [extra sweep args]; SHARDS=N runs N sweep processes on the one database (dbpf sweep
+  # --shard i/N: each takes every N-th scene group), so one's compile overlaps the others' episodes on the GPU
   local name=$1 stem=$2; shift 2
   [ -f ".gpu/results/$stem.sqlite" ] && cp ".gpu/results/$stem.sqlite" "$OUT/$stem.sqlite"
-  /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
-    --no-progress --mjx-impl "$(mjx_impl)" ${MAX_TRIALS:+--max-trials $MAX_TRIALS} "$@" \
-    2> >(grep -v -i -E "warp|^\s+(Average|Page size|Swaps|File system|Socket|Signals|Minor|Major|Voluntary|Involuntary|Percent|System time|User time|Command|Exit status)" >&2)
+  local n=${SHARDS:-1} i tag
+  for ((i = 0; i < n; i++)); do
+    tag=$([ "$n" -gt 1 ] && echo "[shard $i/$n] ")
+    { XLA_PYTHON_CLIENT_PREALLOCATE=$([ "$n" -gt 1 ] && echo false || echo true) \
+      /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
+        --no-progress --mjx-impl "$(mjx_impl)" ${MAX_TRIALS:+--max-trials $MAX_TRIALS} \
+        $([ "$n" -gt 1 ] && echo "--shard $i/$n") "$@" \
+        2> >(grep --line-buffered -v -i -E "warp|^\s+(Average|Page size|Swaps|File system|Socket|Signals|Minor|Major|Voluntary|Involuntary|Percent|System time|User time|Command|Exit status)" \
+             | sed -u "s|^|$tag|" >&2); } | sed -u "s|^|$tag|" &
+  done
+  wait
   python3 -m dbpf_jax.cli report "$OUT/$stem.sqlite" --plots "$OUT/$stem.png" --out "$OUT/$stem.md" || true
 }
 

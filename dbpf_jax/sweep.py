@@ -57,24 +57,34 @@ def pending(cfg: SweepConfig, done: set) -> list[tuple[Cell, str, int]]:
 
 
 def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, backend: str, device: str,
-              progress: bool = True, max_trials: int | None = None) -> dict:
+              progress: bool = True, max_trials: int | None = None, shard: tuple[int, int] | None = None) -> dict:
     """Run every trial of `cfg` not yet in `db`, `batch` episodes at a time; a batch holds trials of one group
     (`run_batch.group`, default one (cell, method)).
+
+    shard (i, n): run only the groups whose index in the whole grid's group order is i mod n, so n processes
+    started on one database split the grid without overlap (on one GPU, one process's compile then overlaps
+    another's episodes). max_trials: at most this many pending trials now (whole batches first).
 
     Returns:
         {"ran": trials run now, "skipped": already done, "wall_s": seconds, "peak_host_mb", "peak_device_mb"}
     """
     from tqdm import tqdm
 
+    if shard is not None and not (len(shard) == 2 and 0 <= shard[0] < shard[1]):
+        raise ValueError(f"shard: allowed (i, n) with 0 <= i < n; got {shard!r}")
     t0 = time.time()
+    group = getattr(run_batch, "group", one_cell_and_method)
     with ResultStore(db) as store:
         done = store.done(cfg.name)
         todo = pending(cfg, done)
+        if shard is not None:
+            order = list(dict.fromkeys(group(c, m) for c, m, _ in pending(cfg, set())))  # the whole grid's
+            mine = {g for j, g in enumerate(order) if j % shard[1] == shard[0]}
+            todo = [(c, m, t) for c, m, t in todo if group(c, m) in mine]
         if max_trials is not None:
             todo = todo[:max_trials]
         bar = tqdm(total=cfg.n_trials, initial=cfg.n_trials - len(pending(cfg, done)), unit="trial",
                    desc=cfg.name, disable=not progress, dynamic_ncols=True)
-        group = getattr(run_batch, "group", one_cell_and_method)
         groups: dict[object, list[tuple[Cell, str, int]]] = {}
         for c, m, t in todo:
             groups.setdefault(group(c, m), []).append((c, m, t))

@@ -60,3 +60,26 @@ def test_sweep_cli_names_a_bad_filter():
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--objects", "7"])
     with pytest.raises(SystemExit, match="--max-trials"):
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--max-trials", "0"])
+    with pytest.raises(SystemExit, match="--shard: allowed I/N"):
+        dbpf(["sweep", "table2", "--db", "unused.sqlite", "--shard", "2/2"])
+
+
+def test_shards_split_the_grid_without_overlap(tmp_path):
+    cfg = parse_config({"scenario": {"objects": [1, 5, 11]}, "method": {"name": ["dbpf", "dbpf-no-rs"]},
+                        "run": {"trials": 3}})
+    db = str(tmp_path / "r.sqlite")
+    import threading
+
+    recs = [Recorder() for _ in range(3)]
+    workers = [threading.Thread(target=run_sweep, args=(cfg, db, rec, 8, "test", "cpu"),
+                                kwargs=dict(progress=False, shard=(i, 3))) for i, rec in enumerate(recs)]
+    for w in workers:  # at the same time, on one database
+        w.start()
+    for w in workers:
+        w.join()
+    groups = [{(c[0], c[1]) for c in rec.calls} for rec in recs]
+    assert [len(g) for g in groups] == [2, 2, 2] and len(set().union(*groups)) == 6  # 6 (cell, method) groups
+    with ResultStore(db) as s:
+        assert len(s.rows(cfg.name)) == 18
+    with pytest.raises(ValueError, match="shard"):
+        run_sweep(cfg, db, Recorder(), batch=8, backend="test", device="cpu", progress=False, shard=(3, 3))

@@ -23,6 +23,9 @@ def add_arguments(p):
     p.add_argument("--max-trials", type=int, default=None,
                    help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
                         "call; the rest follow into the same database)")
+    p.add_argument("--shard", default=None, metavar="I/N",
+                   help="run only every N-th scene group of the grid, from the I-th (0-based): N processes on one "
+                        "database split the grid without overlap")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -57,6 +60,15 @@ def main(args) -> int:
         if not want_n or not want_n <= set(counts):
             raise SystemExit(f"--objects: allowed a comma-separated subset of {counts}; got {args.objects!r}")
         cfg = dataclasses.replace(cfg, cells=tuple(c for c in cfg.cells if c.objects in want_n))
+    shard = None
+    if args.shard is not None:
+        try:
+            shard = tuple(int(x) for x in args.shard.split("/"))
+            ok = len(shard) == 2 and 0 <= shard[0] < shard[1]
+        except ValueError:
+            ok = False
+        if not ok:
+            raise SystemExit(f"--shard: allowed I/N with 0 <= I < N (e.g. 0/3); got {args.shard!r}")
     if args.max_trials is not None and args.max_trials < 1:
         raise SystemExit(f"--max-trials: allowed an integer >= 1; got {args.max_trials}")
     from dbpf_jax.loop import make_batch_runner
@@ -68,7 +80,7 @@ def main(args) -> int:
     from dbpf_jax.sweep import run_sweep
 
     out = run_sweep(cfg, args.db, runner, batch=batch, backend=backend, device=device,
-                    progress=not args.no_progress, max_trials=args.max_trials)
+                    progress=not args.no_progress, max_trials=args.max_trials, shard=shard)
     print(f"{cfg.name}: ran {out['ran']} trials ({out['skipped']} already done) in {out['wall_s']:.1f} s on "
           f"{device} ({backend}, batch {batch}); peak host memory {out['peak_host_mb']:.0f} MB"
           + (f", peak device memory {out['peak_device_mb']:.0f} MB" if out["peak_device_mb"] else ""))
