@@ -48,10 +48,9 @@ class KalmanConfig:
             z = p - latency * v (the constant-velocity model run backwards). Without it the estimate trails the
             bin by v * latency: 4 mm at 6 cm/s, 13 mm during a 20 cm/s push. 1/15 s is the simulated marker's
             delay (sensors.MarkerConfig: 2 frames at 30 Hz); on a robot, the camera's measured delay. Off (0) by
-            default: in the closed loop it bought nothing measurable. On Disturbed static (a bin at rest between
-            pushes) the estimate's 95th-percentile error grew (11.6-13.3 mm against 9.0-11.0 mm on 5 traced
-            trials: the extrapolation v * latency overshoots each push's stop), and a paired A/B of 16 trials
-            picked 14 against 16 with 5 bin contacts against 2 (benchmarks/README.md, Closed loop).
+            default: on a conveyor it cuts the estimate's median error tenfold (4 mm to 0.35 mm), yet paired
+            closed-loop A/Bs picked 27 of 32 trials with it against 32 of 32 without (Fully dynamic and
+            Disturbed static, 16 each; benchmarks/README.md): something downstream depends on the lag.
     """
 
     sigma_pos: float = 0.002
