@@ -70,6 +70,8 @@ def main():
     ap.add_argument("--cell", type=int, default=0, help="index of the cell in the config")
     ap.add_argument("--method", default="dbpf")
     ap.add_argument("--trials", type=int, default=16)
+    ap.add_argument("--first", type=int, default=0,
+                    help="index of the cell's first trial (its seeds: first .. first + trials - 1)")
     ap.add_argument("--variant", action="append", required=True, help="'base' or 'path=value,...' (repeat)")
     ap.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
     ap.add_argument("--quality", choices=("full", "fast"), default="full")
@@ -88,11 +90,13 @@ def main():
     if not 0 <= a.cell < len(cfg.cells):
         raise SystemExit(f"--cell: allowed 0..{len(cfg.cells) - 1}; got {a.cell}")
     cell = cfg.cells[a.cell]
-    seeds = [cfg.trial_seed(cell, a.method, i) for i in range(a.trials)]
+    if a.first < 0 or a.trials < 1:
+        raise SystemExit(f"--first, --trials: allowed first >= 0 and trials >= 1; got {a.first}, {a.trials}")
+    seeds = [cfg.trial_seed(cell, a.method, i) for i in range(a.first, a.first + a.trials)]
     base = dataclasses.replace(loop.LoopConfig.quality(a.quality), mjx_impl=a.mjx_impl)
     variants = [(v, dataclasses.replace(base, agent=apply_overrides(base.agent, v))) for v in a.variant]
     backend = a.backend if a.backend == "cpu" else f"mjx-{a.mjx_impl}"
-    out = dict(config=a.config, cell=cell.label(), method=a.method, trials=a.trials, backend=backend,
+    out = dict(config=a.config, cell=cell.label(), method=a.method, trials=a.trials, first=a.first, backend=backend,
                device=str(jax.devices()[0].device_kind), variants=[])
     for name, lc in variants:
         t0 = time.perf_counter()
