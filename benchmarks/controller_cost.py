@@ -1,0 +1,64 @@
+"""What bounds the DBPF controller step: XLA's cost analysis (flops, bytes accessed) of the compiled, vmapped step.
+
+Compiles `jax.jit(jax.vmap(step))` of the full-preset controller (Kalman, perception + TAMN selection, task model,
+one MPPI iteration at K = 500, H = 30; both branches of the depth-frame `lax.cond` are in the program) for a batch
+of episodes on abstract inputs, without running it, and reports the compiled program's flops and bytes accessed
+per episode with their arithmetic intensity. The figures are those of the backend that compiles (this CPU's XLA
+fusion; a GPU's fusion moves fewer bytes), so they bound the intensity rather than measure a GPU's traffic.
+
+    python benchmarks/controller_cost.py --batch 8 --out benchmarks/results/cpu
+"""
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from dbpf_jax import agent, loop  # noqa: E402
+from dbpf_jax.experiments import Cell  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=8, help="episodes in the vmapped step (the costs are per episode)")
+    ap.add_argument("--out", type=Path, required=True, help="folder for controller_cost.json")
+    a = ap.parse_args(argv)
+    if a.batch < 1:
+        raise SystemExit(f"--batch: allowed an integer >= 1; got {a.batch}")
+    B = a.batch
+    ep = loop.Episodes(Cell("middle", 11, "cluttered", "constant", 0.08), "cpu", loop.LoopConfig.quality("full"))
+    cfg = ep.cfg.agent
+    init, step, abl1 = ep.controller("dbpf")
+
+    def spec(shape, dtype=jnp.float32):
+        return jax.ShapeDtypeStruct(shape, dtype)
+
+    astate = jax.eval_shape(jax.vmap(init), spec((B, 7)), jax.eval_shape(jax.vmap(jax.random.PRNGKey),
+                                                                         spec((B,), jnp.int32)))
+    H, W = cfg.intr.height, cfg.intr.width
+    obs = agent.DBPFObs(t=spec((B,)), q=spec((B, 7)), qd=spec((B, 7)), force=spec((B,)), attached=spec((B,), bool),
+                        depth=spec((B, H, W)), marker=spec((B, 3)), has_marker=spec((B,), bool))
+    abl = jax.tree_util.tree_map(lambda x: spec((B,) + jnp.shape(x), jnp.asarray(x).dtype), abl1)
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None))).lower(astate, obs, abl, spec((), bool)).compile()
+    t_compile = time.perf_counter() - t0
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, list) else ca
+    flops, nbytes = float(ca["flops"]), float(ca["bytes accessed"])
+    c = cfg.controller.mppi
+    res = dict(benchmark="controller_cost", device=jax.devices()[0].device_kind, batch=B, compile_s=t_compile,
+               mppi_samples=c.num_samples, mppi_horizon=c.horizon, camera=[W, H],
+               flops_per_episode=flops / B, bytes_per_episode=nbytes / B, flops_per_byte=flops / nbytes)
+    print(json.dumps(res))
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "controller_cost.json").write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
