@@ -15,6 +15,7 @@
 #             machine copied to /tmp/parts and this call's .carry*/; put it first. The parts are either a wheel
 #             split by ../shared/device/split.sh (3 calls) or benchmarks/warp_carry.sh's xz tarball of the wheel
 #             without warp-clang.so, Warp's CPU compiler, which a CUDA device never loads (2 calls)
+#   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500)
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
@@ -101,6 +102,8 @@ for stage in "$@"; do
       python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} --chunks 2 \
         --out "$OUT" >> "$OUT/profile.log" 2>&1
       grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;
+    cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
+      python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT" 2>&1 | tail -3 ;;
     stability)
       python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
       JAX_ENABLE_X64=1 python3 benchmarks/mjx_stability.py --out "$OUT" --variants base \
