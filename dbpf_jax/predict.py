@@ -49,8 +49,8 @@ class KalmanConfig:
             bin by v * latency: 4 mm at 6 cm/s, 13 mm during a 20 cm/s push. 1/15 s is the simulated marker's
             delay (sensors.MarkerConfig: 2 frames at 30 Hz); on a robot, the camera's measured delay. Off (0) by
             default: on a conveyor it cuts the estimate's median error tenfold (4 mm to 0.35 mm), yet paired
-            closed-loop A/Bs picked 27 of 32 trials with it against 32 of 32 without (Fully dynamic and
-            Disturbed static, 16 each; benchmarks/README.md): something downstream depends on the lag.
+            closed-loop A/Bs picked 42 of 48 trials with it against 47 of 48 without, and more slowly (Fully
+            dynamic 32, Disturbed static 16; benchmarks/README.md): something downstream depends on the lag.
     """
 
     sigma_pos: float = 0.002
