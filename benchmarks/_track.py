@@ -10,13 +10,20 @@ def add_args(ap):
     ap.add_argument("--trials", default="0,1,2,3", help="comma-separated trial indices of the cell")
 
 
-def episodes(a):
-    """(sweep config, cell, trial indices, loop.Episodes on C MuJoCo at the full preset) for the parsed args."""
-    from dbpf_jax import experiments, loop
+def cell_trials(a):
+    """(sweep config, cell, trial indices) for the parsed args."""
+    from dbpf_jax import experiments
 
     cfg = experiments.load_config(experiments.builtin_configs().get(a.config, a.config))
-    cell = cfg.cells[a.cell]
-    return cfg, cell, [int(x) for x in a.trials.split(",")], loop.Episodes(cell, "cpu", loop.LoopConfig.quality("full"))
+    return cfg, cfg.cells[a.cell], [int(x) for x in a.trials.split(",")]
+
+
+def episodes(a):
+    """(sweep config, cell, trial indices, loop.Episodes on C MuJoCo at the full preset) for the parsed args."""
+    from dbpf_jax import loop
+
+    cfg, cell, trials = cell_trials(a)
+    return cfg, cell, trials, loop.Episodes(cell, "cpu", loop.LoopConfig.quality("full"))
 
 
 def run(a, cfg, cell, ep, trials, on_tick):

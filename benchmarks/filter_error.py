@@ -42,7 +42,7 @@ def main(argv=None) -> int:
 
     from dbpf_jax import loop
 
-    cfg, cell, trials, _ = _track.episodes(a)
+    cfg, cell, trials = _track.cell_trials(a)  # each variant builds its own Episodes
     seeds = [cfg.trial_seed(cell, a.method, t) for t in trials]
     base = loop.LoopConfig.quality("full")
     result = dict(config=a.config, cell=cell.key, method=a.method, trials=trials, backend="cpu", variants=[])

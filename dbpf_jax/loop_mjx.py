@@ -312,7 +312,7 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
     t0 = time.perf_counter()
     carry, chunk, _, (abl, dyn) = initial_carry(ep, seeds, record, devices, methods, cells)
     jax.block_until_ready(carry)
-    ep.timing = dict(batch=B, setup_s=time.perf_counter() - t0, chunk_s=[])  # wall times of this batch's parts
+    ep.timing = dict(setup_s=time.perf_counter() - t0, chunk_s=[])  # wall times of this batch's parts
     trace = []
     while True:
         k0 = int(carry[0])
