@@ -146,9 +146,8 @@ def _cell(r):
 def table_markdown(rows: list[dict], title: str = "") -> str:
     """Markdown table in the layout of the paper's table that matches the rows' sweep.
 
-    Table I layout when one cell and several methods; Table II when the columns are object counts and rows
-    scenes x methods; Table III when the columns are bins and rows arrangement x speed; else one row per
-    (cell, method).
+    Table I layout when one cell and several methods; Table III (columns bins, rows arrangement x speed) when
+    the rows differ in bin, arrangement or speed; else Table II (columns object counts, rows scenes x methods).
     """
     if not rows:
         return f"### {title}\n\n(no trials)\n"
@@ -166,7 +165,8 @@ def table_markdown(rows: list[dict], title: str = "") -> str:
         for m in order:
             s = summarize(groups[(next(iter(cells)), m)])
             out.append("| " + " | ".join([METHOD_NAMES.get(m, m)] + _fmt(s) + [str(s["n"])]) + " |")
-    elif len(bins) > 1:
+    elif len(bins) > 1 or len({r["arrangement"] for r in rows}) > 1 or len({r["speed"] for r in rows}) > 1:
+        # Table III's layout, also for part of its grid (one bin done so far)
         head = "| Arrangement | Speed | " + " | ".join(f"{b} SR | {b} TT (s) | {b} CR" for b in bins) + " |"
         out += [head, "|" + " --- |" * (2 + 3 * len(bins))]
         keys = sorted({(_cell(r)["arrangement"], json.dumps(_cell(r)["speed"]), r["method"]) for r in rows})

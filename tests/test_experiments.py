@@ -78,6 +78,22 @@ def test_summary_and_table_match_hand_computation():
     assert "| Ours-Full | 50% | 5.0 ± 1.0 | 25% | 4 |" in md
 
 
+def test_table3_layout_for_one_bin_of_its_grid():
+    """A Table III sweep with one bin done so far keeps Table III's rows (arrangement x speed), hand-counted."""
+    cfg = load_config("table3")
+    small = [c for c in cfg.cells if c.bin == "small"]
+    assert len(small) == 8
+    rows = [_row(c, "dbpf", t, t < i + 1, 5.0, False) for i, c in enumerate(small) for t in range(4)]
+    md = table_markdown(rows, "table3")
+    assert "| Arrangement | Speed | small SR | small TT (s) | small CR |" in md
+    neat = [c for c in small if c.arrangement == "neat"]
+    for i, c in enumerate(small):
+        spn = "Varying" if c.motion == "varying" else {0.06: "Slow", 0.08: "Middle", 0.1: "Fast"}[c.speed]
+        sr = f"{100 * min(i + 1, 4) / 4:.0f}%"
+        assert f"| {c.arrangement.capitalize()} | {spn} | {sr} | 5.0 ± 0.0 | 0% |" in md
+    assert len(neat) == 4 and md.count("| Neat |") == 4 and md.count("| Cluttered |") == 4
+
+
 def test_cli_runs_as_a_module():
     """`python -m dbpf_jax.cli` (the GPU script's entry point) runs the CLI: a bad config is reported, exit 2."""
     import subprocess
