@@ -3,9 +3,11 @@
 Physics only (env_throughput.py's scene: middle bin, 11 objects, 8 cm/s, the arm holding its home pose), from the
 same resets: the objects' positions after --ticks control ticks on Warp against C MuJoCo, and C MuJoCo against
 itself started 1 um off (every third object coordinate). Also the first wrist depth frame (t = 0) of Table I's
-cell on both back ends, from the sweep's reset keys.
+cell on both back ends, from the sweep's reset keys. --config/--cell put both checks on a sweep cell's scene
+instead (its bin, objects, arrangement and motion; the physics run from its own resets).
 
     python benchmarks/physics_drift.py --out benchmarks/results/cpu     (runs Warp on the CPU; a GPU works too)
+    python benchmarks/physics_drift.py --config table3 --cell 0 --out /tmp/drift   (Table III's small neat bin)
 """
 import argparse
 import dataclasses
@@ -21,6 +23,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="folder for physics_drift.json")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--ticks", type=int, default=250, help="control ticks (50 Hz) of physics")
+    ap.add_argument("--config", default=None, help="sweep config of --cell (default: env_throughput's scene "
+                    "for the physics, Table I's cell for the depth frames)")
+    ap.add_argument("--cell", type=int, default=0, help="index of the cell in --config")
     a = ap.parse_args(argv)
 
     import jax
@@ -31,9 +36,15 @@ def main(argv=None) -> int:
     from dbpf_jax import experiments, loop, loop_mjx, sensors, sim
 
     B, ticks = a.batch, a.ticks
+    cfg = experiments.load_config(experiments.builtin_configs()[a.config or "table1"])
+    if not 0 <= a.cell < len(cfg.cells):
+        raise SystemExit(f"--cell: allowed 0..{len(cfg.cells) - 1}; got {a.cell}")
+    cell = cfg.cells[a.cell if a.config else 0]
+    lc = loop.LoopConfig.quality("full")
+    scenario = loop.scenario_of(cell, lc.n_layouts) if a.config else SCENARIO
     keys = jax.random.split(jax.random.PRNGKey(7), B)
-    envc = sim.make_env(SCENARIO, "cpu", threads=2)
-    p = sim.make_env(SCENARIO, "mjx", impl="warp").params
+    envc = sim.make_env(scenario, "cpu", threads=2)
+    p = sim.make_env(scenario, "mjx", impl="warp").params
     ob = np.asarray(p.ids["obj_body"])
 
     t0 = time.perf_counter()
@@ -57,9 +68,6 @@ def main(argv=None) -> int:
     d_floor = np.linalg.norm(x_c_perturbed - x_c, axis=-1) * 1e3
     stat = lambda d: dict(median_mm=round(float(np.median(d)), 3), max_mm=round(float(d.max()), 2))  # noqa: E731
 
-    cfg = experiments.load_config(experiments.builtin_configs()["table1"])
-    cell = cfg.cells[0]
-    lc = loop.LoopConfig.quality("full")
     ep_c = loop.Episodes(cell, "cpu", lc)
     ep_w = loop.Episodes(cell, "mjx", dataclasses.replace(lc, mjx_impl="warp"))
     pw, intr = ep_w.env.params, lc.agent.intr
@@ -79,7 +87,7 @@ def main(argv=None) -> int:
         depth.append(dict(trial=t, hits_warp=int((dw > 0).sum()), hits_c=int((dc > 0).sum()),
                           max_abs_diff_m=float(np.abs(dw - dc)[both].max())))
 
-    result = dict(scenario=str(SCENARIO), device=str(jax.devices()[0].device_kind), batch=B, ticks=ticks,
+    result = dict(scenario=str(scenario), depth_cell=cell.key, device=str(jax.devices()[0].device_kind), batch=B, ticks=ticks,
                   seconds=ticks * 0.02, warp_vs_c=stat(d_warp), c_vs_c_perturbed_1um=stat(d_floor),
                   warp_s=round(t_warp, 1), first_depth_frame=depth)
     print(json.dumps(result, indent=1))

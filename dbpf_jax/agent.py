@@ -39,9 +39,10 @@ class DBPFConfig:
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
         grasp_clearance: candidates whose wrist (link 7, flange, tool and camera spheres: rigid with the tool
-            pose) comes closer than this (m) to the estimated bin at the pressed pose, the contact pose or
-            backed off along the approach (grasp_backoff, m) are dropped (collision.grasp_clearance), unless the
-            bin is out of the collision cost (no-DO). The planner's margin eps_env would hold the cup short of them.
+            pose) comes closer than this (m) to the estimated bin at the pressed pose (grasp_depth, m past the
+            surface), the contact pose or backed off along the approach (grasp_backoff, m) are dropped
+            (collision.grasp_clearance), unless the bin is out of the collision cost (no-DO). The planner's margin
+            eps_env would hold the cup short of them.
         A quarter of the depth frame's candidates are drawn near the tracked target (perception.n_focus), so the
         choice can stay on it: with uniform draws only, the target's object often had no candidate that passed
         the filters, the choice jumped, and Alg. 1 answered Surpass (109 Surpass entries in 32 Table I episodes;
@@ -60,6 +61,7 @@ class DBPFConfig:
     reanchor_q: float = 0.05
     grasp_clearance: float = 0.01
     grasp_backoff: tuple = (0.05, 0.10)
+    grasp_depth: float = 0.015
 
     def __post_init__(self):
         if self.task.n_min > self.intr.width * self.intr.height:
@@ -69,6 +71,8 @@ class DBPFConfig:
             raise ValueError(f"DBPFConfig.depth_every must be >= 1 tick, got {self.depth_every}")
         if not 0.0 <= self.grasp_clearance <= 0.1:
             raise ValueError(f"DBPFConfig.grasp_clearance must be in [0, 0.1] m, got {self.grasp_clearance}")
+        if not 0.0 <= self.grasp_depth <= 0.1:
+            raise ValueError(f"DBPFConfig.grasp_depth must be in [0, 0.1] m, got {self.grasp_depth}")
         if not all(0.0 < b <= 0.5 for b in self.grasp_backoff):
             raise ValueError(f"DBPFConfig.grasp_backoff entries must be in (0, 0.5] m, got {self.grasp_backoff}")
         if not 0.0 <= self.lookahead <= 2.0:
@@ -154,7 +158,7 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
     c_init, c_step = make_controller(cfg.controller, params.ctrl)
     dt = cfg.controller.dt_ctrl
     tc = cfg.task
-    grasp_offsets = jnp.asarray((0.5 * tc.press, 0.0) + tuple(-b for b in cfg.grasp_backoff))
+    grasp_offsets = jnp.asarray((cfg.grasp_depth, 0.0) + tuple(-b for b in cfg.grasp_backoff))
     wrist = collision.wrist_spheres(panda)
 
     def init(q: jax.Array, key: jax.Array) -> DBPFState:

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dbpf_jax.poses import suction_pose
 from dbpf_jax.task import (Ablation, Mode, Perception, TaskConfig, TaskInputs, init_task, resight,
@@ -115,3 +116,12 @@ def test_surpass_leads_the_tracked_target_without_running_away():
     st, out = task_step(cfg, abl, st, inputs(0.05, perc(s=moved)))
     assert int(st.mode) == Mode.TRACK
     np.testing.assert_allclose(out.T_target[:3, 3], moved[:3, 3] + r - 0.10 * moved[:3, 2], atol=1e-6)
+
+
+@pytest.mark.parametrize("field, value", [("grasp_depth", -0.01), ("grasp_depth", 0.2), ("grasp_clearance", 0.5),
+                                          ("grasp_backoff", (0.0,)), ("lookahead", 3.0), ("depth_every", 0)])
+def test_dbpf_config_bad_values_name_the_field(field, value):
+    from dbpf_jax.agent import DBPFConfig
+
+    with pytest.raises(ValueError, match=f"DBPFConfig.{field} (entries )?must"):
+        DBPFConfig(**{field: value})
