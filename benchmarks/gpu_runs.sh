@@ -28,7 +28,9 @@
 # 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
 # compiles its kernels for minutes; later calls on the same machine reuse its kernel cache. Measured on a fresh H200:
 # 122 s of Warp kernel compile inside the first batch of 300 (288 s in all), so a fresh machine needs about 450 s
-# of device time for one batch (start, the two warp calls, the batch). A refused start cost 180-195 s of device
+# of device time for one batch (start, the two warp calls, the batch). SHARDS=2 on a fresh H100 (2026-12-14): two
+# table3 batches of 400 ended together in 375 s (setup with Warp's compile 140 s, XLA compile 41 s, each in both
+# processes at once), about 460 s one after the other; the GPU ran 8,080 episode-ticks/s for the two together. A refused start cost 180-195 s of device
 # time each, three times in one session: ask `status` and wait out its none_now line rather than retrying.
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl, trimesh, ruckig 0.19.4 and, for the
