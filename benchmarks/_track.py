@@ -10,12 +10,20 @@ def add_args(ap):
     ap.add_argument("--trials", default="0,1,2,3", help="comma-separated trial indices of the cell")
 
 
-def cell_trials(a):
-    """(sweep config, cell, trial indices) for the parsed args."""
+def sweep_cell(config: str, index: int):
+    """(sweep config, its cell `index`) for a built-in config name or a TOML path; a bad index exits naming --cell."""
     from dbpf_jax import experiments
 
-    cfg = experiments.load_config(experiments.builtin_configs().get(a.config, a.config))
-    return cfg, cfg.cells[a.cell], [int(x) for x in a.trials.split(",")]
+    cfg = experiments.load_config(experiments.builtin_configs().get(config, config))
+    if not 0 <= index < len(cfg.cells):
+        raise SystemExit(f"--cell: allowed 0..{len(cfg.cells) - 1}; got {index}")
+    return cfg, cfg.cells[index]
+
+
+def cell_trials(a):
+    """(sweep config, cell, trial indices) for the parsed args."""
+    cfg, cell = sweep_cell(a.config, a.cell)
+    return cfg, cell, [int(x) for x in a.trials.split(",")]
 
 
 def episodes(a):

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+import _track
+
 
 def apply_overrides(cfg, spec: str):
     """cfg (a frozen dataclass) with `a.b=value,...` overrides; values are parsed as Python literals."""
@@ -81,15 +83,12 @@ def main():
 
     import jax
 
-    from dbpf_jax import experiments, loop, loop_mjx
+    from dbpf_jax import loop, loop_mjx
     from dbpf_jax.paths import enable_compilation_cache
 
     enable_compilation_cache()
 
-    cfg = experiments.load_config(experiments.builtin_configs().get(a.config, a.config))
-    if not 0 <= a.cell < len(cfg.cells):
-        raise SystemExit(f"--cell: allowed 0..{len(cfg.cells) - 1}; got {a.cell}")
-    cell = cfg.cells[a.cell]
+    cfg, cell = _track.sweep_cell(a.config, a.cell)
     if a.first < 0 or a.trials < 1:
         raise SystemExit(f"--first, --trials: allowed first >= 0 and trials >= 1; got {a.first}, {a.trials}")
     seeds = [cfg.trial_seed(cell, a.method, i) for i in range(a.first, a.first + a.trials)]

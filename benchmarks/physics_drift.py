@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+import _track
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -33,13 +35,10 @@ def main(argv=None) -> int:
 
     from env_throughput import SCENARIO, _hold
 
-    from dbpf_jax import experiments, loop, loop_mjx, sensors, sim
+    from dbpf_jax import loop, loop_mjx, sensors, sim
 
     B, ticks = a.batch, a.ticks
-    cfg = experiments.load_config(experiments.builtin_configs()[a.config or "table1"])
-    if not 0 <= a.cell < len(cfg.cells):
-        raise SystemExit(f"--cell: allowed 0..{len(cfg.cells) - 1}; got {a.cell}")
-    cell = cfg.cells[a.cell if a.config else 0]
+    cfg, cell = _track.sweep_cell(a.config or "table1", a.cell if a.config else 0)
     lc = loop.LoopConfig.quality("full")
     scenario = loop.scenario_of(cell, lc.n_layouts) if a.config else SCENARIO
     keys = jax.random.split(jax.random.PRNGKey(7), B)
@@ -87,8 +86,8 @@ def main(argv=None) -> int:
         depth.append(dict(trial=t, hits_warp=int((dw > 0).sum()), hits_c=int((dc > 0).sum()),
                           max_abs_diff_m=float(np.abs(dw - dc)[both].max())))
 
-    result = dict(scenario=str(scenario), depth_cell=cell.key, device=str(jax.devices()[0].device_kind), batch=B, ticks=ticks,
-                  seconds=ticks * 0.02, warp_vs_c=stat(d_warp), c_vs_c_perturbed_1um=stat(d_floor),
+    result = dict(scenario=str(scenario), depth_cell=cell.key, device=str(jax.devices()[0].device_kind), batch=B,
+                  ticks=ticks, seconds=ticks * 0.02, warp_vs_c=stat(d_warp), c_vs_c_perturbed_1um=stat(d_floor),
                   warp_s=round(t_warp, 1), first_depth_frame=depth)
     print(json.dumps(result, indent=1))
     out = Path(a.out)

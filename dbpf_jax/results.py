@@ -165,7 +165,7 @@ def table_markdown(rows: list[dict], title: str = "") -> str:
         for m in order:
             s = summarize(groups[(next(iter(cells)), m)])
             out.append("| " + " | ".join([METHOD_NAMES.get(m, m)] + _fmt(s) + [str(s["n"])]) + " |")
-    elif len(bins) > 1 or len({json.dumps([_cell(r)["arrangement"], _cell(r)["speed"]]) for r in rows}) > 1:
+    elif len(bins) > 1 or len({(_cell(r)["arrangement"], json.dumps(_cell(r)["speed"])) for r in rows}) > 1:
         # Table III's layout, also for part of its grid (one bin done so far)
         head = "| Arrangement | Speed | " + " | ".join(f"{b} SR | {b} TT (s) | {b} CR" for b in bins) + " |"
         out += [head, "|" + " --- |" * (2 + 3 * len(bins))]
