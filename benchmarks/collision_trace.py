@@ -5,7 +5,12 @@ Runs trials of one sweep cell on the C MuJoCo back end (full preset) and, at eac
 `collision_tol`), records the commanded task mode, whether an object was attached, the robot geom and the box it
 met, the bin's true velocity (a push is a step in it), and the planner's own smallest sphere-bin distance along its
 plan (`DBPFCommand.d_dynamic`, computed on the *estimated* bin). d_dynamic > 0 at a real contact means the
-estimate or the tracking was off, not the plan.
+estimate or the tracking was off, or that the sim's body is larger than the planner's.
+
+Beside the sim's own check (points on the arm links' collision meshes, `sim.robot_env_distances`), the script
+measures the meshes exactly with C MuJoCo (`sim_cpu.MeshProbe`, mj_geomDistance on their convex hulls) against the
+same boxes, with the camera, tool and cup as they are: `min_mesh_dist_mm` and the first tick where that distance is
+below zero, both while the trial is running (before its first contact or its success).
 
     python benchmarks/collision_trace.py --config table2 --cell 5 --trials 9,76,2,12 --out benchmarks/results/cpu
 """
@@ -29,7 +34,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import mujoco
 
-    from dbpf_jax import sim, task
+    from dbpf_jax import robot, sim, sim_cpu, task
 
     cfg, cell, trials, ep = _track.episodes(a)
     p = ep.env.params
@@ -37,29 +42,51 @@ def main(argv=None) -> int:
     distances = jax.jit(lambda gx, gm: sim.robot_env_distances(p, gx, gm))  # (robot capsules, boxes)
 
     first, d_min = {}, np.full(len(trials), np.inf)
+    probe, link_body, tool_rows = None, None, None  # built at the first tick, from the episode's model
+    mesh_min, mesh_first = np.full(len(trials), np.inf), {}
 
     def on_tick(k, state, cmd, depth):
+        nonlocal probe, link_body, tool_rows
         coll = np.asarray(state.tick.metrics.collision)
         for i, (model, d) in enumerate(zip(state.models, state.datas)):
             dist = np.asarray(distances(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat.reshape(-1, 3, 3))))
             d_min[i] = min(d_min[i], float(dist.min()))
+            if probe is None:
+                box_h = np.concatenate([model.geom_size[bg], np.asarray(p.box_h)])
+                probe = sim_cpu.MeshProbe(box_h)
+                link_body = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in robot.ARM_LINKS[1:8]]
+                tool_rows = slice(len(link_body), None)  # camera, tool, cup: the sim's own shapes
+            box_c = np.concatenate([d.geom_xpos[bg], np.asarray(p.box_c)])
+            box_R = np.concatenate([d.geom_xmat[bg].reshape(-1, 3, 3), np.asarray(p.box_R)])
+            if i in first or bool(np.asarray(state.tick.metrics.success)[i]):
+                continue  # the trial has ended
+            dm = probe(d.xpos[link_body], d.xmat[link_body].reshape(-1, 3, 3), box_c, box_R)
+            dmin = min(float(dm.min()), float(dist[tool_rows].min()))
+            mesh_min[i] = min(mesh_min[i], dmin)
+            if dmin < 0 and i not in mesh_first:
+                li, bi = np.unravel_index(np.argmin(dm), dm.shape)
+                mesh_first[i] = dict(t=round(k * ep.dt, 3), mode=task.Mode(int(np.asarray(cmd.mode)[i])).name,
+                                     part=(robot.ARM_LINKS[1 + li] if dm.min() <= dist[tool_rows].min()
+                                           else "camera/tool/cup"), depth_mm=round(-dmin * 1e3, 2))
             if coll[i] and i not in first:
                 gi, bi = np.unravel_index(np.argmin(dist), dist.shape)
                 box = (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(bg[bi])) or f"bin geom {bi}"
                        if bi < len(bg) else f"static box {bi - len(bg)}")
                 first[i] = dict(t=round(k * ep.dt, 3), mode=task.Mode(int(np.asarray(cmd.mode)[i])).name,
                                 attached=bool(np.asarray(state.tick.attached)[i] >= 0),
-                                robot_geom=mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(rg[gi]))
-                                or f"robot geom {gi}", box=box, depth_mm=round(float(-dist.min() * 1e3), 2),
+                                robot_geom=(robot.ARM_LINKS[1 + gi] if gi < len(link_body)  # a link's mesh
+                                            else mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(rg[gi]))), box=box, depth_mm=round(float(-dist.min() * 1e3), 2),
                                 v_bin_cm_s=[round(float(v) * 100, 2) for v in d.qvel[np.asarray(p.ids["bin_dof"])]],
-                                d_dynamic_mm=round(float(np.asarray(cmd.d_dynamic)[i] * 1e3), 2))
+                                d_dynamic_mm=round(float(np.asarray(cmd.d_dynamic)[i] * 1e3), 2),
+                                mesh_dist_mm=round(dmin * 1e3, 2))
 
     t0 = time.perf_counter()
     res = _track.run(a, cfg, cell, ep, trials, on_tick)
     rows = []
     for i, (t, r) in enumerate(zip(trials, res)):
         rows.append(dict(trial=t, success=bool(r.success), failure=r.failure, collision=bool(r.collision),
-                         min_env_dist_mm=float(d_min[i] * 1e3), first_contact=first.get(i)))
+                         min_env_dist_mm=float(d_min[i] * 1e3), first_contact=first.get(i),
+                         min_mesh_dist_mm=float(mesh_min[i] * 1e3), first_mesh_contact=mesh_first.get(i)))
         print(json.dumps(rows[-1]), flush=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

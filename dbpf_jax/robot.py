@@ -128,13 +128,17 @@ def _origin(elem) -> np.ndarray:
     return T
 
 
-def read_stl(path: Path) -> np.ndarray:
-    """Unique vertices (V, 3) of a binary STL file."""
+def read_stl_triangles(path: Path) -> np.ndarray:
+    """Triangles (T, 3, 3) of a binary STL file."""
     data = path.read_bytes()
     n = int(np.frombuffer(data[80:84], dtype="<u4")[0])
     rec = np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
-    tris = np.frombuffer(data[84:84 + 50 * n], dtype=rec)
-    return np.unique(tris["v"].reshape(-1, 3).astype(np.float64), axis=0)
+    return np.frombuffer(data[84:84 + 50 * n], dtype=rec)["v"].astype(np.float64)
+
+
+def read_stl(path: Path) -> np.ndarray:
+    """Unique vertices (V, 3) of a binary STL file."""
+    return np.unique(read_stl_triangles(path).reshape(-1, 3), axis=0)
 
 
 def parse_urdf(path: Path) -> dict:
@@ -172,13 +176,43 @@ def parse_srdf_disabled(path: Path) -> set[frozenset]:
     return {frozenset((d.get("link1"), d.get("link2"))) for d in root.findall("disable_collisions")}
 
 
-def mesh_vertices(link: str) -> np.ndarray:
-    """Collision-mesh vertices (V, 3) of an arm link in that link's frame."""
+def mesh_triangles(link: str) -> np.ndarray:
+    """Collision-mesh triangles (T, 3, 3) of an arm link in that link's frame."""
     d = description_dir()
     info = parse_urdf(d / "urdf" / "panda.urdf")["meshes"][link]
-    v = read_stl(d / info[0])
     T = info[1]
-    return v @ T[:3, :3].T + T[:3, 3]
+    return read_stl_triangles(d / info[0]) @ T[:3, :3].T + T[:3, 3]
+
+
+def mesh_vertices(link: str) -> np.ndarray:
+    """Collision-mesh vertices (V, 3) of an arm link in that link's frame."""
+    return np.unique(mesh_triangles(link).reshape(-1, 3), axis=0)
+
+
+def mesh_surface_points(link: str, spacing: float) -> np.ndarray:
+    """Points (P, 3) on an arm link's collision mesh, in the link's frame: on each triangle its edges at steps of
+    at most `spacing` (m) and a square lattice of that spacing in its plane, so that every point of the surface is
+    within about `spacing` / sqrt(2) of a sample."""
+    pts = []
+    for a, b, c in mesh_triangles(link):
+        for p, q in ((a, b), (b, c), (c, a)):
+            n = max(1, int(math.ceil(np.linalg.norm(q - p) / spacing)))
+            pts.append(p + np.linspace(0.0, 1.0, n + 1)[:, None] * (q - p))
+        e1 = (b - a) / np.linalg.norm(b - a)
+        e2 = (c - a) - ((c - a) @ e1) * e1
+        if np.linalg.norm(e2) < 1e-12:
+            continue
+        e2 /= np.linalg.norm(e2)
+        uv = np.array([[0.0, 0.0], [(b - a) @ e1, 0.0], [(c - a) @ e1, (c - a) @ e2]])
+        lo, hi = uv.min(0), uv.max(0)
+        gu, gv = np.meshgrid(np.arange(lo[0], hi[0], spacing), np.arange(lo[1], hi[1], spacing), indexing="ij")
+        g = np.stack([gu.ravel(), gv.ravel()], 1)
+        # inside test by barycentric coordinates of g in the 2D triangle uv
+        M = np.array([uv[1] - uv[0], uv[2] - uv[0]]).T
+        w = np.linalg.solve(M, (g - uv[0]).T).T
+        inside = (w[:, 0] >= 0) & (w[:, 1] >= 0) & (w.sum(1) <= 1)
+        pts.append(a + g[inside, :1] * e1 + g[inside, 1:] * e2)
+    return np.unique(np.round(np.concatenate(pts), 9), axis=0)
 
 
 # Spheres per link, chosen so that the arm has ~40 and the whole model 50-60 spheres.

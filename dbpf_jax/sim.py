@@ -19,6 +19,7 @@ import dataclasses
 import math
 
 import flax.struct
+import mujoco
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -118,6 +119,8 @@ class Params:
     box_c: jax.Array  # (S, 3) static obstacle centres
     box_h: jax.Array  # (S, 3)
     box_R: jax.Array  # (S, 3, 3)
+    link_pts: jax.Array  # (P, 3) points on the arm links' collision meshes, each in its link capsule's geom frame
+    link_seg: jax.Array  # (P,) int32: which of ids["robot_geoms"][:7] (links 1-7) each point belongs to
     kp: jax.Array  # (7,)
     kv: jax.Array  # (7,)
     q_min: jax.Array  # (7,)
@@ -172,12 +175,30 @@ def is_warp(p: Params) -> bool:
     return p.host_model is not None
 
 
+MESH_SPACING = 0.008  # m, sample spacing on the links' collision meshes for the contact check (robot_env_distances)
+
+
+def _link_points(sc: scene.Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Points on the collision meshes of arm links 1-7 (robot.mesh_surface_points, MESH_SPACING), moved from each
+    link's frame into the frame of its capsule geom (the geom robot_env_distances is given poses of)."""
+    m = sc.model
+    pts, seg = [], []
+    for k, (name, g) in enumerate(zip(robot.ARM_LINKS[1:8], np.asarray(sc.ids["robot_geoms"])[:7])):
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, m.geom_quat[g])
+        v = robot.mesh_surface_points(name, MESH_SPACING)
+        pts.append((v - m.geom_pos[g]) @ R.reshape(3, 3))  # body -> geom frame: R^T (v - pos)
+        seg.append(np.full(len(v), k))
+    return np.concatenate(pts), np.concatenate(seg)
+
+
 def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Params:
     """Host side: the arrays of a built scene (mx: an mjx.Model of sc.model, mjx_model(sc) if None)."""
     s, info = sc.scenario, sc.info
     ph = s.physics
     urdf = robot.parse_urdf(robot.description_dir() / "urdf" / "panda.urdf")
     motion, speed = motion_arrays(s.motion, s.speed)
+    link_pts, link_seg = _link_points(sc)
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return Params(
         mx=mjx_model(sc) if mx is None else mx, layouts=f(sc.layouts),
@@ -186,7 +207,7 @@ def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Param
         obj_radius=f([np.linalg.norm(o["half"]) for o in sc.objects]),
         obj_size=f(sc.model.geom_size[sc.ids["obj_geom"]]), cup_radius=f(sc.model.geom_size[sc.ids["cup_geom"], 0]),
         box_c=f(info["static_centres"]), box_h=f(info["static_half"]), box_R=f(info["static_rot"]),
-        kp=f(ph.kp), kv=f(ph.kv), q_min=f(urdf["q_min"]), q_max=f(urdf["q_max"]),
+        link_pts=f(link_pts), link_seg=jnp.asarray(link_seg, jnp.int32), kp=f(ph.kp), kv=f(ph.kv), q_min=f(urdf["q_min"]), q_max=f(urdf["q_max"]),
         ids=_static_ids(sc.ids), cfg=cfg, substeps=ph.substeps, dt=ph.dt)
 
 
@@ -263,25 +284,40 @@ def capsule_box_distance(a, b, r, c, R, h, iters: int = 24) -> jax.Array:
 
 
 def robot_env_distance(p: Params, geom_xpos, geom_xmat) -> jax.Array:
-    """Smallest signed distance (scalar, m) between the robot's capsules (arm, camera housing, tool, cup) and
-    the bin walls plus the static cuboids (pedestal, table, conveyor). geom_xpos (G, 3), geom_xmat (G, 3, 3)."""
+    """Smallest signed distance (scalar, m) between the robot (arm links' collision meshes, camera housing, tool,
+    cup) and the bin walls plus the static cuboids (pedestal, table, conveyor). geom_xpos (G, 3), geom_xmat
+    (G, 3, 3)."""
     return jnp.min(robot_env_distances(p, geom_xpos, geom_xmat))
 
 
 def robot_env_distances(p: Params, geom_xpos, geom_xmat) -> jax.Array:
-    """The pairs behind robot_env_distance: (C, B) signed distances of the robot capsules ids["robot_geoms"] to
-    the bin geoms ids["bin_geoms"] followed by the static cuboids (box_c)."""
+    """The pairs behind robot_env_distance: (C, B) signed distances of the robot parts ids["robot_geoms"] (arm
+    links 1-7, camera housing, tool, cup) to the bin geoms ids["bin_geoms"] followed by the static cuboids (box_c).
+
+    The arm links are measured as their collision meshes (example-robot-data's convex hulls, what the planner's
+    spheres cover), through points on them (p.link_pts, MESH_SPACING apart) in the box SDF: the points lie on the
+    surface, so a distance is at most about MESH_SPACING / sqrt(2) too large, and a contact shallower than that can
+    be missed (tests/test_sim.py checks against C MuJoCo's mj_geomDistance). The scene's capsule of a link covers
+    its mesh loosely (up to 4 cm beyond it across the forearm, link 5), so it is drawn but not measured. The camera
+    housing, tool and cup are measured as their own capsules and sphere.
+    """
     rg = np.array(p.ids["robot_geoms"])
     bg = np.array(p.ids["bin_geoms"])
-    size = p.mx.geom_size[rg]  # (C, 3): capsule radius, half length; sphere radius
-    half_len = jnp.where(jnp.asarray(p.mx.geom_type)[rg] == 3, size[:, 1], 0.0)
-    axis = geom_xmat[rg][:, :, 2]
-    a = geom_xpos[rg] - axis * half_len[:, None]
-    b = geom_xpos[rg] + axis * half_len[:, None]
     c = jnp.concatenate([geom_xpos[bg], p.box_c])
     R = jnp.concatenate([geom_xmat[bg], p.box_R])
     h = jnp.concatenate([p.mx.geom_size[bg], p.box_h])
-    return capsule_box_distance(a, b, size[:, 0], c, R, h)
+    tg = rg[7:]  # camera housing, tool, cup
+    size = p.mx.geom_size[tg]  # (C, 3): capsule radius, half length; sphere radius
+    half_len = jnp.where(jnp.asarray(p.mx.geom_type)[tg] == 3, size[:, 1], 0.0)
+    axis = geom_xmat[tg][:, :, 2]
+    a = geom_xpos[tg] - axis * half_len[:, None]
+    b = geom_xpos[tg] + axis * half_len[:, None]
+    d_tool = capsule_box_distance(a, b, size[:, 0], c, R, h)
+    lg = rg[:7]
+    x = jnp.einsum("pij,pj->pi", geom_xmat[lg][p.link_seg], p.link_pts) + geom_xpos[lg][p.link_seg]  # (P, 3)
+    d_pts = jax.vmap(lambda c, R, h: box_sdf(x, c, R, h), out_axes=1)(c, R, h)  # (P, B)
+    d_links = jax.ops.segment_min(d_pts, p.link_seg, num_segments=7, indices_are_sorted=True)
+    return jnp.concatenate([d_links, d_tool])
 
 
 def _quat_conj(q):

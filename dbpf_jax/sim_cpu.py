@@ -163,3 +163,43 @@ class CpuEnv:
         """(B, n_obj, 3) world object centres (privileged; for tests and scripted controllers)."""
         ob = np.asarray(self.ids["obj_body"])
         return np.stack([d.xpos[ob] for d in state.datas])
+
+
+class MeshProbe:
+    """C MuJoCo's own distance (mj_geomDistance) between the arm links' collision meshes (links 1-7, convex hulls
+    of example-robot-data's collision STLs) and a set of boxes: the reference for the sim's robot-environment
+    collision detection. A probe model holds one mocap body a mesh and one a box; __call__ places them.
+
+    Args:
+        box_h: (B, 3) half sizes of the boxes (bin walls, static cuboids).
+    """
+
+    def __init__(self, box_h: np.ndarray):
+        links = robot.ARM_LINKS[1:8]
+        box_h = np.asarray(box_h, float).reshape(-1, 3)
+        assets = "".join(f'<mesh name="{n}" vertex="{scene._f(robot.mesh_vertices(n))}"/>' for n in links)
+        bodies = "".join(f'<body name="{n}" mocap="true"><geom name="{n}" type="mesh" mesh="{n}" contype="0" '
+                         f'conaffinity="0"/></body>' for n in links)
+        bodies += "".join(f'<body name="box{i}" mocap="true"><geom name="box{i}" type="box" size="{scene._f(h)}" '
+                          f'contype="0" conaffinity="0"/></body>' for i, h in enumerate(box_h))
+        self.model = mujoco.MjModel.from_xml_string(
+            f"<mujoco><asset>{assets}</asset><worldbody>{bodies}</worldbody></mujoco>")
+        self.data = mujoco.MjData(self.model)
+        self.n_links, self.n_boxes = len(links), len(box_h)
+        self._fromto = np.zeros(6)
+
+    def __call__(self, link_pos, link_mat, box_c, box_R, distmax: float = 0.2) -> np.ndarray:
+        """(7, B) signed distances (m; distmax where farther) of the link meshes at world poses (link_pos (7, 3),
+        link_mat (7, 3, 3)) to the boxes at (box_c (B, 3), box_R (B, 3, 3))."""
+        m, d = self.model, self.data
+        pos = np.concatenate([np.asarray(link_pos).reshape(-1, 3), np.asarray(box_c).reshape(-1, 3)])
+        mats = np.concatenate([np.asarray(link_mat).reshape(-1, 3, 3), np.asarray(box_R).reshape(-1, 3, 3)])
+        for i, (p, R) in enumerate(zip(pos, mats)):
+            d.mocap_pos[i] = p
+            mujoco.mju_mat2Quat(d.mocap_quat[i], np.ascontiguousarray(R, dtype=float).ravel())
+        mujoco.mj_kinematics(m, d)
+        out = np.empty((self.n_links, self.n_boxes))
+        for i in range(self.n_links):
+            for j in range(self.n_boxes):
+                out[i, j] = mujoco.mj_geomDistance(m, d, i, self.n_links + j, distmax, self._fromto)
+        return out

@@ -43,6 +43,51 @@ def test_capsule_box_distance_matches_dense_sampling():
             assert got[i, j] == pytest.approx(sdf.min() - r[i], abs=2e-4)
 
 
+def test_robot_env_distances_match_c_mujoco_on_the_link_meshes():
+    """The arm links' distances to the bin and static boxes against C MuJoCo's mj_geomDistance on the links'
+    collision meshes (sim_cpu.MeshProbe), at random arm configurations; the camera, tool and cup rows against
+    mj_geomDistance on the scene's own geoms."""
+    import mujoco
+
+    from dbpf_jax import sim_cpu
+
+    sc = scene.build_scene(scene.Scenario(bin="large", n_objects=1, motion="static", n_layouts=1))
+    p = sim.make_params(sc)
+    m, ids = sc.model, sc.ids
+    d = mujoco.MjData(m)
+    bg = np.asarray(ids["bin_geoms"])
+    probe = sim_cpu.MeshProbe(np.concatenate([m.geom_size[bg], np.asarray(p.box_h)]))
+    bodies = [m.body(n).id for n in robot.ARM_LINKS[1:8]]
+    static = [m.geom(n).id for n in scene.STATIC_BOXES]
+    tool = np.asarray(ids["robot_geoms"])[7:]
+    f = jax.jit(lambda gx, gm: sim.robot_env_distances(p, gx, gm))
+    rng = np.random.default_rng(0)
+    ref_all, got_all = [], []
+    for _ in range(120):
+        d.qpos[ids["arm_qpos"]] = rng.uniform(np.asarray(p.q_min), np.asarray(p.q_max))
+        mujoco.mj_forward(m, d)
+        got = np.asarray(f(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat.reshape(-1, 3, 3))))
+        ref = probe(d.xpos[bodies], d.xmat[bodies].reshape(-1, 3, 3),
+                    np.concatenate([d.geom_xpos[bg], np.asarray(p.box_c)]),
+                    np.concatenate([d.geom_xmat[bg].reshape(-1, 3, 3), np.asarray(p.box_R)]), distmax=0.3)
+        near = np.abs(ref) < 0.1
+        ref_all += list(ref[near])
+        got_all += list(got[:7][near])
+        # camera housing, tool and cup: their own geoms, against the bin and the static boxes
+        boxes = list(bg) + static
+        ref_t = np.array([[mujoco.mj_geomDistance(m, d, int(a), int(b), 0.3, None) for b in boxes] for a in tool])
+        sep_t = (ref_t > 0) & (ref_t < 0.1)  # in contact, MuJoCo reports a penetration depth, the SDF a deepest point
+        np.testing.assert_allclose(got[7:][sep_t], ref_t[sep_t], atol=5e-4)
+        assert np.all(got[7:][ref_t < -1e-3] < 0)
+    ref_all, got_all = np.array(ref_all), np.array(got_all)
+    assert len(ref_all) >= 50 and np.sum(ref_all < 0) >= 10  # near pairs and contacts both occur
+    sep = ref_all > 0
+    # points on the surface: never nearer than the mesh, and at this spacing within 3 mm of it
+    assert np.all(got_all[sep] >= ref_all[sep] - 1e-4) and np.all(got_all[sep] <= ref_all[sep] + 3e-3)
+    # a contact is reported as one, and a clearance as one
+    assert np.all(got_all[ref_all < -3e-3] < 0) and np.all(got_all[ref_all > 3e-3] > 0)
+
+
 def test_cup_contact_matches_c_mujoco_contacts():
     """The closed-form cup-object distance and normal against C MuJoCo's contacts (sphere-box, sphere-capsule,
     sphere-sphere), with the cup's margin widened so MuJoCo also reports pairs 0-5 mm apart."""
