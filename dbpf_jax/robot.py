@@ -2,8 +2,8 @@
 
 The kinematic tree is read at load time from the Panda URDF shipped in the PyPI package
 ``example-robot-data``; the disabled self-collision pairs come from its SRDF. The collision-sphere model
-is fitted at load time to the URDF collision meshes (every mesh vertex lies inside a sphere of its link),
-plus spheres for the suction tool and the wrist camera, which replace the Franka hand.
+is fitted at load time to the URDF collision meshes (every point of a mesh's surface, faces included, lies inside a
+sphere of its link), plus spheres for the suction tool and the wrist camera, which replace the Franka hand.
 
 Frames: ``world`` is the scene frame, ``base`` the robot's link0, ``flange`` the URDF ``panda_link8``,
 ``tool`` the suction-cup tip (z axis = approach direction, pointing out of the cup).
@@ -215,7 +215,10 @@ def mesh_surface_points(link: str, spacing: float) -> np.ndarray:
     return np.unique(np.round(np.concatenate(pts), 9), axis=0)
 
 
-# Spheres per link, chosen so that the arm has ~40 and the whole model 50-60 spheres.
+# Spheres per link, chosen so that the arm has ~40 and the whole model 50-60 spheres. More do not make them much
+# tighter: a sphere that covers a cross-section of a link (up to 11 x 18 cm) bulges past its flat sides anyway
+# (median 18-29 mm beyond the mesh at this count, 14-30 mm at twice it; benchmarks/README.md, the contact check).
+SPHERE_FIT_SPACING = 0.005  # m, sample spacing on the mesh surface that the spheres are fitted to and cover
 SPHERES_PER_LINK = {"panda_link0": 4, "panda_link1": 6, "panda_link2": 6, "panda_link3": 6,
                     "panda_link4": 6, "panda_link5": 7, "panda_link6": 5, "panda_link7": 4}
 
@@ -248,6 +251,13 @@ def fit_spheres(vertices: np.ndarray, k: int, iters: int = 30) -> tuple[np.ndarr
     radii = np.array([d[lab == i, i].max() if np.any(lab == i) else 0.0 for i in range(k)])
     keep = radii > 0
     return centres[keep], radii[keep]
+
+
+@functools.lru_cache(maxsize=None)
+def _link_spheres(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """The spheres of an arm link (its frame): fit_spheres over points on its collision mesh's surface, not only
+    its vertices (the hull's faces between vertices stood up to 87 mm outside spheres fitted to the vertices)."""
+    return fit_spheres(mesh_surface_points(name, SPHERE_FIT_SPACING), SPHERES_PER_LINK[name])
 
 
 def _tool_spheres(tool: ToolConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -286,7 +296,7 @@ def _load_cached(tool: ToolConfig, base_xyz: tuple, base_yaw: float) -> Panda:
 
     links, centres, radii = [], [], []
     for li, name in enumerate(ARM_LINKS[:-1]):
-        c, r = fit_spheres(mesh_vertices(name), SPHERES_PER_LINK[name])
+        c, r = _link_spheres(name)
         links += [li] * len(r)
         centres.append(c)
         radii.append(r)

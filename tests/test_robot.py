@@ -63,7 +63,8 @@ def test_spheres_cover_collision_meshes(panda):
     assert 50 <= S <= 60, S
     centres, radii, links = map(np.asarray, (panda.sphere_center, panda.sphere_radius, panda.sphere_link))
     for li, name in enumerate(robot.ARM_LINKS[:-1]):
-        v = robot.mesh_vertices(name)
+        # the whole surface, faces included (3 mm samples, finer than the fit's), not only the vertices
+        v = np.concatenate([robot.mesh_vertices(name), robot.mesh_surface_points(name, 0.003)])
         m = links == li
         d = np.linalg.norm(v[:, None] - centres[m][None], axis=-1) - radii[m][None]
         assert d.min(1).max() < 0.003, (name, d.min(1).max())
