@@ -22,7 +22,8 @@
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
 # MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf"; MAX_TRIALS=N runs
 # at most N pending trials (whole batches: size it so they end inside the call); TABLE2_STEM names table2's database;
-# OBJECTS=11 runs only that column of table2; SHARDS=N splits a sweep's scene groups over N processes on the GPU.
+# OBJECTS=11 runs only that column of table2; TABLE3_STEM and BINS=large (only that bin) do the same for table3;
+# SHARDS=N splits a sweep's scene groups over N processes on the GPU.
 # Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
 # a batch takes about as long at 100 episodes as at 300, so size batches to the call: on Warp a batch of 300 takes
 # 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
@@ -30,7 +31,9 @@
 # 122 s of Warp kernel compile inside the first batch of 300 (288 s in all), so a fresh machine needs about 450 s
 # of device time for one batch (start, the two warp calls, the batch). SHARDS=2 on a fresh H100 (2026-12-14): two
 # table3 batches of 400 ended together in 375 s (setup with Warp's compile 140 s, XLA compile 41 s, each in both
-# processes at once), about 460 s one after the other; the GPU ran 8,080 episode-ticks/s for the two together. A refused start cost 180-195 s of device
+# processes at once), about 460 s one after the other; the GPU ran 8,080 episode-ticks/s for the two together. On a
+# warm machine (Warp's kernels cached) the same pair of batches took 205 s, and one table2 batch of 300 160 s
+# (2026-12-14). A refused start cost 180-195 s of device
 # time each, three times in one session: ask `status` and wait out its none_now line rather than retrying.
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl, trimesh, ruckig 0.19.4 and, for the
@@ -92,7 +95,7 @@ for stage in "$@"; do
     table2)
       sweep "${TABLE2_CONFIG:-table2}" "${TABLE2_STEM:-table2_gpu}" --methods dbpf ${OBJECTS:+--objects $OBJECTS} ${SWEEP_ARGS:-} ;;
     table3)
-      sweep table3 table3_gpu ${SWEEP_ARGS:-} ;;
+      sweep table3 "${TABLE3_STEM:-table3_gpu}" ${BINS:+--bins $BINS} ${SWEEP_ARGS:-} ;;
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;

@@ -58,10 +58,24 @@ def test_sweep_cli_names_a_bad_filter():
 
     with pytest.raises(SystemExit, match=r"--objects: allowed a comma-separated subset of \[1, 5, 11\]"):
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--objects", "7"])
+    with pytest.raises(SystemExit, match=r"--bins: allowed a comma-separated subset of \['large', 'middle', 'small'\]"):
+        dbpf(["sweep", "table3", "--db", "unused.sqlite", "--bins", "huge"])
     with pytest.raises(SystemExit, match="--max-trials"):
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--max-trials", "0"])
     with pytest.raises(SystemExit, match="--shard: allowed I/N"):
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--shard", "2/2"])
+
+
+def test_bins_and_objects_filters_keep_only_those_cells():
+    from dbpf_jax.commands.sweep import _only
+    from dbpf_jax.experiments import builtin_configs, load_config
+
+    t3 = load_config(builtin_configs()["table3"])
+    large = _only(t3, "bin", "large", str, flag="--bins")
+    assert len(large.cells) == 8 and {c.bin for c in large.cells} == {"large"}
+    assert [c for c in t3.cells if c.bin == "large"] == list(large.cells)  # same cells, same order (same seeds)
+    t2 = load_config(builtin_configs()["table2"])
+    assert {c.objects for c in _only(t2, "objects", "1,11", int).cells} == {1, 11}
 
 
 def test_shards_split_the_grid_without_overlap(tmp_path):

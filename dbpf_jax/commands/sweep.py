@@ -15,6 +15,9 @@ def add_arguments(p):
     p.add_argument("--objects", default=None,
                    help="comma-separated object counts: run only the config's cells with these (same seeds as the "
                         "whole grid; e.g. one column of Table II)")
+    p.add_argument("--bins", default=None,
+                   help="comma-separated bin names: run only the config's cells with these (same seeds as the whole "
+                        "grid; e.g. one bin of Table III)")
     p.add_argument("--batch", type=int, default=None, help="episodes a batch (default: fit the device memory)")
     p.add_argument("--quality", choices=("full", "fast"), default="full",
                    help="controller preset: the paper's settings, or a small one (low resolution, small K) for tests")
@@ -27,6 +30,23 @@ def add_arguments(p):
                    help="run only every N-th scene group of the grid, from the I-th (0-based): N processes on one "
                         "database split the grid without overlap")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _only(cfg, field: str, arg, conv, flag: str | None = None):
+    """The config with only its cells whose `field` is in the comma-separated `arg` (None: all of them)."""
+    import dataclasses
+
+    if arg is None:
+        return cfg
+    flag = flag or f"--{field}"
+    have = sorted({getattr(c, field) for c in cfg.cells}, key=lambda v: (isinstance(v, str), v))
+    try:
+        want = {conv(x.strip()) for x in arg.split(",") if x.strip()}
+    except ValueError:
+        want = set()
+    if not want or not want <= set(have):
+        raise SystemExit(f"{flag}: allowed a comma-separated subset of {have}; got {arg!r}")
+    return dataclasses.replace(cfg, cells=tuple(c for c in cfg.cells if getattr(c, field) in want))
 
 
 def main(args) -> int:
@@ -51,15 +71,8 @@ def main(args) -> int:
         if not want or bad:
             raise SystemExit(f"--methods: allowed a comma-separated subset of {list(cfg.methods)}; got {args.methods!r}")
         cfg = dataclasses.replace(cfg, methods=tuple(m for m in cfg.methods if m in want))
-    if args.objects is not None:
-        counts = sorted({c.objects for c in cfg.cells})
-        try:
-            want_n = {int(x) for x in args.objects.split(",") if x.strip()}
-        except ValueError:
-            want_n = set()
-        if not want_n or not want_n <= set(counts):
-            raise SystemExit(f"--objects: allowed a comma-separated subset of {counts}; got {args.objects!r}")
-        cfg = dataclasses.replace(cfg, cells=tuple(c for c in cfg.cells if c.objects in want_n))
+    cfg = _only(cfg, "objects", args.objects, int)
+    cfg = _only(cfg, "bin", args.bins, str, flag="--bins")
     shard = None
     if args.shard is not None:
         try:
