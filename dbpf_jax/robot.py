@@ -223,41 +223,46 @@ SPHERES_PER_LINK = {"panda_link0": 4, "panda_link1": 6, "panda_link2": 6, "panda
                     "panda_link4": 6, "panda_link5": 7, "panda_link6": 5, "panda_link7": 4}
 
 
-def fit_spheres(vertices: np.ndarray, k: int, iters: int = 30) -> tuple[np.ndarray, np.ndarray]:
-    """Cover a vertex set by k spheres: k-means centres seeded along the principal axis, each radius the
-    largest distance to a vertex assigned to it (so every vertex is covered exactly)."""
-    mean = vertices.mean(0)
-    _, _, vt = np.linalg.svd(vertices - mean, full_matrices=False)
-    t = (vertices - mean) @ vt[0]
-    order = np.argsort(t)
-    centres = np.stack([vertices[idx].mean(0) for idx in np.array_split(order, k)])
+def fit_spheres(surface: np.ndarray, triangles: np.ndarray, k: int, iters: int = 30,
+                n_volume: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
+    """Cover a convex body by k spheres: centres by k-means over points of its volume (so they sit inside it, not
+    on its skin), radii just large enough that every surface point lies in a sphere.
 
-    def assign(c):
-        d = np.linalg.norm(vertices[:, None] - c[None], axis=-1)
-        return d.argmin(1), d
-
+    Args:
+        surface: (P, 3) points on the body's surface (e.g. mesh_surface_points), all of which end up covered.
+        triangles: (T, 3, 3) the body's convex hull (its faces), for the volume samples.
+    Returns:
+        centres (k', 3), radii (k',), k' <= k (empty clusters dropped).
+    """
+    centroid = surface.mean(0)
+    n = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    n *= np.where(np.einsum("ti,ti->t", n, triangles[:, 0] - centroid) < 0, -1.0, 1.0)[:, None]  # outward
+    off = np.einsum("ti,ti->t", n, triangles[:, 0])
+    rng = np.random.default_rng(0)  # fixed: the model is the same on every load
+    lo, hi = surface.min(0), surface.max(0)
+    vol = rng.uniform(lo, hi, (10 * n_volume, 3))
+    vol = vol[np.all(vol @ n.T <= off, axis=1)][:n_volume]
+    _, _, vt = np.linalg.svd(vol - vol.mean(0), full_matrices=False)
+    order = np.argsort((vol - vol.mean(0)) @ vt[0])
+    centres = np.stack([vol[idx].mean(0) for idx in np.array_split(order, k)])  # seeded along the principal axis
     for _ in range(iters):
-        lab, _ = assign(centres)
-        centres = np.stack([vertices[lab == i].mean(0) if np.any(lab == i) else centres[i] for i in range(k)])
-    # Min-max refinement: move each centre toward its farthest vertex set's bounding-sphere centre.
-    for _ in range(iters):
-        lab, d = assign(centres)
-        for i in range(k):
-            pts = vertices[lab == i]
-            if len(pts):
-                lo, hi = pts.min(0), pts.max(0)
-                centres[i] = 0.5 * centres[i] + 0.5 * (lo + hi) / 2
-    lab, d = assign(centres)
-    radii = np.array([d[lab == i, i].max() if np.any(lab == i) else 0.0 for i in range(k)])
+        lab = np.linalg.norm(vol[:, None] - centres[None], axis=-1).argmin(1)
+        centres = np.stack([vol[lab == i].mean(0) if np.any(lab == i) else centres[i] for i in range(k)])
+    d = np.linalg.norm(surface[:, None] - centres[None], axis=-1)  # (P, k)
+    owner = d.argmin(1)
+    radii = np.array([d[owner == i, i].max() if np.any(owner == i) else 0.0 for i in range(k)])
+    for _ in range(10):  # hand each point to the sphere it needs the least of (most inside, else least outside)
+        owner = (d - radii[None]).argmin(1)
+        radii = np.array([d[owner == i, i].max() if np.any(owner == i) else 0.0 for i in range(k)])
     keep = radii > 0
     return centres[keep], radii[keep]
 
 
 @functools.lru_cache(maxsize=None)
 def _link_spheres(name: str) -> tuple[np.ndarray, np.ndarray]:
-    """The spheres of an arm link (its frame): fit_spheres over points on its collision mesh's surface, not only
-    its vertices (the hull's faces between vertices stood up to 87 mm outside spheres fitted to the vertices)."""
-    return fit_spheres(mesh_surface_points(name, SPHERE_FIT_SPACING), SPHERES_PER_LINK[name])
+    """The spheres of an arm link (its frame), fitted to its collision mesh's whole surface, faces included. Spheres
+    fitted to the vertices alone left the hull's faces up to 87 mm outside them."""
+    return fit_spheres(mesh_surface_points(name, SPHERE_FIT_SPACING), mesh_triangles(name), SPHERES_PER_LINK[name])
 
 
 def _tool_spheres(tool: ToolConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -130,9 +130,6 @@ def test_velocity_matching_drives_the_tool(panda, ctrl):
     assert ctrl[2]._cache_size() == 1  # other weights, same compiled program
 
 
-N_WALL = 300  # ticks of the wall crossing's run (its own compiled scan)
-
-
 def test_goes_over_a_bin_wall(panda, ctrl):
     local = collision.bin_local("middle")
     A = np.array([0.5, -0.25, 0.09], np.float32)  # outside the bin's -y wall (y = -0.095), below its rim
@@ -145,8 +142,7 @@ def test_goes_over_a_bin_wall(panda, ctrl):
     d_seg = np.asarray(collision.bin_distances(local, jnp.asarray(BIN_POSE, jnp.float32), 0.0, jnp.asarray(seg),
                                                jnp.full(200, r_tool)))
     assert d_seg.min() < -0.01
-    # 6 s: with spheres that cover the links' whole meshes the crossing takes about 4 s (tick 201 within 1 cm)
-    q, qd, stop = run(ctrl, q0, np.broadcast_to(down_pose(B), (N_WALL, 4, 4)), bin_pose=BIN_POSE)
+    q, qd, stop = run(ctrl, q0, np.broadcast_to(down_pose(B), (N_TICKS, 4, 4)), bin_pose=BIN_POSE)
     X = jax.jit(jax.vmap(lambda a: robot.sphere_positions(panda, a)))(jnp.asarray(q))
     d = np.asarray(collision.bin_distances(local, jnp.asarray(BIN_POSE, jnp.float32), 0.0, X,
                                            panda.sphere_radius))  # (T, S) every sphere, every tick
