@@ -42,31 +42,24 @@ def main(argv=None) -> int:
     distances = jax.jit(lambda gx, gm: sim.robot_env_distances(p, gx, gm))  # (robot capsules, boxes)
 
     first, d_min = {}, np.full(len(trials), np.inf)
-    probe, link_body, tool_rows = None, None, None  # built at the first tick, from the episode's model
+    probe = sim_cpu.MeshProbe(ep.sc.model, p)
+    n_links = probe.n_links  # rows of `dist`: the links' meshes, then the camera, tool and cup (the sim's shapes)
     mesh_min, mesh_first = np.full(len(trials), np.inf), {}
 
     def on_tick(k, state, cmd, depth):
-        nonlocal probe, link_body, tool_rows
         coll = np.asarray(state.tick.metrics.collision)
         for i, (model, d) in enumerate(zip(state.models, state.datas)):
             dist = np.asarray(distances(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat.reshape(-1, 3, 3))))
             d_min[i] = min(d_min[i], float(dist.min()))
-            if probe is None:
-                box_h = np.concatenate([model.geom_size[bg], np.asarray(p.box_h)])
-                probe = sim_cpu.MeshProbe(box_h)
-                link_body = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in robot.ARM_LINKS[1:8]]
-                tool_rows = slice(len(link_body), None)  # camera, tool, cup: the sim's own shapes
-            box_c = np.concatenate([d.geom_xpos[bg], np.asarray(p.box_c)])
-            box_R = np.concatenate([d.geom_xmat[bg].reshape(-1, 3, 3), np.asarray(p.box_R)])
             if i in first or bool(np.asarray(state.tick.metrics.success)[i]):
                 continue  # the trial has ended
-            dm = probe(d.xpos[link_body], d.xmat[link_body].reshape(-1, 3, 3), box_c, box_R)
-            dmin = min(float(dm.min()), float(dist[tool_rows].min()))
+            dm = probe(d)
+            dmin = min(float(dm.min()), float(dist[n_links:].min()))
             mesh_min[i] = min(mesh_min[i], dmin)
             if dmin < 0 and i not in mesh_first:
                 li, bi = np.unravel_index(np.argmin(dm), dm.shape)
                 mesh_first[i] = dict(t=round(k * ep.dt, 3), mode=task.Mode(int(np.asarray(cmd.mode)[i])).name,
-                                     part=(robot.ARM_LINKS[1 + li] if dm.min() <= dist[tool_rows].min()
+                                     part=(robot.ARM_LINKS[1 + li] if dm.min() <= dist[n_links:].min()
                                            else "camera/tool/cup"), depth_mm=round(-dmin * 1e3, 2))
             if coll[i] and i not in first:
                 gi, bi = np.unravel_index(np.argmin(dist), dist.shape)
@@ -74,8 +67,9 @@ def main(argv=None) -> int:
                        if bi < len(bg) else f"static box {bi - len(bg)}")
                 first[i] = dict(t=round(k * ep.dt, 3), mode=task.Mode(int(np.asarray(cmd.mode)[i])).name,
                                 attached=bool(np.asarray(state.tick.attached)[i] >= 0),
-                                robot_geom=(robot.ARM_LINKS[1 + gi] if gi < len(link_body)  # a link's mesh
-                                            else mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(rg[gi]))), box=box, depth_mm=round(float(-dist.min() * 1e3), 2),
+                                robot_geom=(robot.ARM_LINKS[1 + gi] if gi < n_links  # a link's mesh
+                                            else mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(rg[gi]))),
+                                box=box, depth_mm=round(float(-dist.min() * 1e3), 2),
                                 v_bin_cm_s=[round(float(v) * 100, 2) for v in d.qvel[np.asarray(p.ids["bin_dof"])]],
                                 d_dynamic_mm=round(float(np.asarray(cmd.d_dynamic)[i] * 1e3), 2),
                                 mesh_dist_mm=round(dmin * 1e3, 2))

@@ -136,10 +136,6 @@ def read_stl_triangles(path: Path) -> np.ndarray:
     return np.frombuffer(data[84:84 + 50 * n], dtype=rec)["v"].astype(np.float64)
 
 
-def read_stl(path: Path) -> np.ndarray:
-    """Unique vertices (V, 3) of a binary STL file."""
-    return np.unique(read_stl_triangles(path).reshape(-1, 3), axis=0)
-
 
 def parse_urdf(path: Path) -> dict:
     """Arm chain link0 -> link8 of the Panda URDF: joint origins, axes, limits and collision meshes."""
@@ -189,6 +185,7 @@ def mesh_vertices(link: str) -> np.ndarray:
     return np.unique(mesh_triangles(link).reshape(-1, 3), axis=0)
 
 
+@functools.lru_cache(maxsize=None)
 def mesh_surface_points(link: str, spacing: float) -> np.ndarray:
     """Points (P, 3) on an arm link's collision mesh, in the link's frame: on each triangle its edges at steps of
     at most `spacing` (m) and a square lattice of that spacing in its plane, so that every point of the surface is
@@ -212,7 +209,9 @@ def mesh_surface_points(link: str, spacing: float) -> np.ndarray:
         w = np.linalg.solve(M, (g - uv[0]).T).T
         inside = (w[:, 0] >= 0) & (w[:, 1] >= 0) & (w.sum(1) <= 1)
         pts.append(a + g[inside, :1] * e1 + g[inside, 1:] * e2)
-    return np.unique(np.round(np.concatenate(pts), 9), axis=0)
+    out = np.unique(np.round(np.concatenate(pts), 9), axis=0)
+    out.setflags(write=False)  # cached: shared by every caller
+    return out
 
 
 # Spheres per link, chosen so that the arm has ~40 and the whole model 50-60 spheres. More do not make them much

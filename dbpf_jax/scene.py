@@ -13,18 +13,18 @@ Layout (world frame, metres; z up):
     whose lowest point is the tool frame) in a child body `cup` that carries the site `tool` and a force sensor.
     One inactive weld (cup <-> object) per object.
   * Arm: link frames, joint axes and limits from the URDF via robot.parse_urdf; one capsule per link fitted to
-    the link's collision mesh (robot.mesh_vertices), drawn only; no meshes in the model. Actuation: one affine servo per joint,
-    tau = kp (q* - q) + kv (qd* - qd), ctrl = kp q* + kv qd*, limited to the URDF effort, gravity compensated.
+    the link's collision mesh (robot.mesh_vertices), drawn only; no meshes in the model. Actuation: one affine
+    servo per joint, tau = kp (q* - q) + kv (qd* - qd), ctrl = kp q* + kv qd*, limited to the URDF effort, gravity
+    compensated.
 
 Contact masks (contype / conaffinity bits): bin 2, objects 4, tool 16. Contacts simulated: object-object,
 object-bin, tool capsule and cup vs objects. Robot (the arm links' collision meshes, camera housing, tool, cup)
 vs bin, table and conveyor is *detected*, not simulated: sim.robot_env_distance checks them against the cuboids of
 cell_info every control tick and flags the episode as a collision (the trial runs on: it counts in the collision
 ratio, and is labelled a collision failure if it does not pick; 80 robot-box contact pairs would cost more than all
-the rest of the physics). The arm links are measured as their
-meshes, not as the capsules: a capsule covers its link loosely (up to 4 cm beyond the forearm's mesh). Not simulated at all: arm links vs
-objects, objects vs table/conveyor (an object leaving the bin falls out of the cell), bin vs conveyor (the bin
-rides on joints).
+the rest of the physics). The arm links are measured as their meshes, not as the capsules: a capsule covers its
+link loosely (up to 4 cm beyond the forearm's mesh). Not simulated at all: arm links vs objects, objects vs
+table/conveyor (an object leaving the bin falls out of the cell), bin vs conveyor (the bin rides on joints).
 """
 
 from __future__ import annotations

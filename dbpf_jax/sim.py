@@ -19,9 +19,9 @@ import dataclasses
 import math
 
 import flax.struct
-import mujoco
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from dbpf_jax import bins, robot, scene
@@ -207,7 +207,8 @@ def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Param
         obj_radius=f([np.linalg.norm(o["half"]) for o in sc.objects]),
         obj_size=f(sc.model.geom_size[sc.ids["obj_geom"]]), cup_radius=f(sc.model.geom_size[sc.ids["cup_geom"], 0]),
         box_c=f(info["static_centres"]), box_h=f(info["static_half"]), box_R=f(info["static_rot"]),
-        link_pts=f(link_pts), link_seg=jnp.asarray(link_seg, jnp.int32), kp=f(ph.kp), kv=f(ph.kv), q_min=f(urdf["q_min"]), q_max=f(urdf["q_max"]),
+        link_pts=f(link_pts), link_seg=jnp.asarray(link_seg, jnp.int32),
+        kp=f(ph.kp), kv=f(ph.kv), q_min=f(urdf["q_min"]), q_max=f(urdf["q_max"]),
         ids=_static_ids(sc.ids), cfg=cfg, substeps=ph.substeps, dt=ph.dt)
 
 

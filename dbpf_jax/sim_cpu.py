@@ -167,16 +167,21 @@ class CpuEnv:
 
 class MeshProbe:
     """C MuJoCo's own distance (mj_geomDistance) between the arm links' collision meshes (links 1-7, convex hulls
-    of example-robot-data's collision STLs) and a set of boxes: the reference for the sim's robot-environment
-    collision detection. A probe model holds one mocap body a mesh and one a box; __call__ places them.
+    of example-robot-data's collision STLs) and the bin's cuboids plus the static ones: the reference for the
+    sim's robot-environment contact check (sim.robot_env_distances). A probe model holds one mocap body a mesh and
+    one a box; __call__ places them as an episode's MjData has them.
 
     Args:
-        box_h: (B, 3) half sizes of the boxes (bin walls, static cuboids).
+        model: the scene's MjModel (for the bin geoms' sizes and the link bodies).
+        p: the scene's sim.Params (the static cuboids).
     """
 
-    def __init__(self, box_h: np.ndarray):
+    def __init__(self, model: mujoco.MjModel, p):
         links = robot.ARM_LINKS[1:8]
-        box_h = np.asarray(box_h, float).reshape(-1, 3)
+        self._bin = np.asarray(p.ids["bin_geoms"])
+        self._bodies = [model.body(n).id for n in links]
+        self._static_c, self._static_R = np.asarray(p.box_c), np.asarray(p.box_R)
+        box_h = np.concatenate([model.geom_size[self._bin], np.asarray(p.box_h)])
         assets = "".join(f'<mesh name="{n}" vertex="{scene._f(robot.mesh_vertices(n))}"/>' for n in links)
         bodies = "".join(f'<body name="{n}" mocap="true"><geom name="{n}" type="mesh" mesh="{n}" contype="0" '
                          f'conaffinity="0"/></body>' for n in links)
@@ -186,20 +191,17 @@ class MeshProbe:
             f"<mujoco><asset>{assets}</asset><worldbody>{bodies}</worldbody></mujoco>")
         self.data = mujoco.MjData(self.model)
         self.n_links, self.n_boxes = len(links), len(box_h)
-        self._fromto = np.zeros(6)
 
-    def __call__(self, link_pos, link_mat, box_c, box_R, distmax: float = 0.2) -> np.ndarray:
-        """(7, B) signed distances (m; distmax where farther) of the link meshes at world poses (link_pos (7, 3),
-        link_mat (7, 3, 3)) to the boxes at (box_c (B, 3), box_R (B, 3, 3))."""
-        m, d = self.model, self.data
-        pos = np.concatenate([np.asarray(link_pos).reshape(-1, 3), np.asarray(box_c).reshape(-1, 3)])
-        mats = np.concatenate([np.asarray(link_mat).reshape(-1, 3, 3), np.asarray(box_R).reshape(-1, 3, 3)])
-        for i, (p, R) in enumerate(zip(pos, mats)):
-            d.mocap_pos[i] = p
-            mujoco.mju_mat2Quat(d.mocap_quat[i], np.ascontiguousarray(R, dtype=float).ravel())
-        mujoco.mj_kinematics(m, d)
-        out = np.empty((self.n_links, self.n_boxes))
-        for i in range(self.n_links):
-            for j in range(self.n_boxes):
-                out[i, j] = mujoco.mj_geomDistance(m, d, i, self.n_links + j, distmax, self._fromto)
-        return out
+    def __call__(self, d: mujoco.MjData, distmax: float = 0.2) -> np.ndarray:
+        """(7, B) signed distances (m; distmax where farther) of the link meshes to the boxes (bin geoms, then the
+        static cuboids), at the poses of the episode's data `d` (after its kinematics)."""
+        m, pd = self.model, self.data
+        pos = np.concatenate([d.xpos[self._bodies], d.geom_xpos[self._bin], self._static_c])
+        mats = np.concatenate([d.xmat[self._bodies].reshape(-1, 3, 3), d.geom_xmat[self._bin].reshape(-1, 3, 3),
+                               self._static_R])
+        for i, (x, R) in enumerate(zip(pos, mats)):
+            pd.mocap_pos[i] = x
+            mujoco.mju_mat2Quat(pd.mocap_quat[i], np.ascontiguousarray(R, dtype=float).ravel())
+        mujoco.mj_kinematics(m, pd)
+        return np.array([[mujoco.mj_geomDistance(m, pd, i, self.n_links + j, distmax, None)
+                          for j in range(self.n_boxes)] for i in range(self.n_links)])

@@ -56,8 +56,7 @@ def test_robot_env_distances_match_c_mujoco_on_the_link_meshes():
     m, ids = sc.model, sc.ids
     d = mujoco.MjData(m)
     bg = np.asarray(ids["bin_geoms"])
-    probe = sim_cpu.MeshProbe(np.concatenate([m.geom_size[bg], np.asarray(p.box_h)]))
-    bodies = [m.body(n).id for n in robot.ARM_LINKS[1:8]]
+    probe = sim_cpu.MeshProbe(m, p)
     static = [m.geom(n).id for n in scene.STATIC_BOXES]
     tool = np.asarray(ids["robot_geoms"])[7:]
     f = jax.jit(lambda gx, gm: sim.robot_env_distances(p, gx, gm))
@@ -67,9 +66,7 @@ def test_robot_env_distances_match_c_mujoco_on_the_link_meshes():
         d.qpos[ids["arm_qpos"]] = rng.uniform(np.asarray(p.q_min), np.asarray(p.q_max))
         mujoco.mj_forward(m, d)
         got = np.asarray(f(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat.reshape(-1, 3, 3))))
-        ref = probe(d.xpos[bodies], d.xmat[bodies].reshape(-1, 3, 3),
-                    np.concatenate([d.geom_xpos[bg], np.asarray(p.box_c)]),
-                    np.concatenate([d.geom_xmat[bg].reshape(-1, 3, 3), np.asarray(p.box_R)]), distmax=0.3)
+        ref = probe(d, distmax=0.3)
         near = np.abs(ref) < 0.1
         ref_all += list(ref[near])
         got_all += list(got[:7][near])
