@@ -13,13 +13,14 @@ import argparse
 import ast
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
 import _track
+
+from dbpf_jax.results import mcnemar_p, wilson
 
 
 def apply_overrides(cfg, spec: str):
@@ -45,25 +46,6 @@ def apply_overrides(cfg, spec: str):
 
         cfg = put(cfg, names)
     return cfg
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
-
-
-def mcnemar_p(b: int, c: int) -> float:
-    """Exact two-sided McNemar test on b, c discordant pairs."""
-    n = b + c
-    if n == 0:
-        return 1.0
-    tail = sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2 ** n
-    return min(1.0, 2 * tail)
 
 
 def main():

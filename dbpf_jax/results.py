@@ -198,6 +198,85 @@ def table_markdown(rows: list[dict], title: str = "") -> str:
     return "\n".join(out) + "\n"
 
 
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a rate k / n (95 % at z = 1.96)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def mcnemar_p(b: int, c: int) -> float:
+    """Exact two-sided McNemar test on b, c discordant pairs."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+def paired(before: list[dict], after: list[dict]) -> list[dict]:
+    """Trials of two runs of the same sweep paired by (sweep, cell, method, trial), one summary per cell and method
+    and a last one over all pairs (cell and method "all"): n pairs, successes and collisions before and after,
+    the discordant counts (picked only before, only after) and the exact McNemar p of the success change.
+
+    Trials present in one run only are left out. A pair whose seeds differ is not the same trial: ValueError."""
+    b_by = {(r["sweep"], r["cell"], r["method"], r["trial"]): r for r in before}
+    groups = defaultdict(list)
+    for r in after:
+        key = (r["sweep"], r["cell"], r["method"], r["trial"])
+        if key in b_by:
+            if b_by[key]["seed"] != r["seed"]:
+                raise ValueError(f"trial {key}: seed {b_by[key]['seed']} before, {r['seed']} after; "
+                                 "the runs are not of the same sweep config")
+            groups[(r["cell"], r["method"])].append((b_by[key], r))
+    out = []
+    for (cell, method), pairs in sorted(groups.items()) + [(("all", "all"), [p for v in groups.values() for p in v])]:
+        if not pairs:
+            continue
+        only_b = sum(1 for x, y in pairs if x["success"] and not y["success"])
+        only_a = sum(1 for x, y in pairs if y["success"] and not x["success"])
+        out.append(dict(cell=cell, method=method, n=len(pairs),
+                        sr_before=sum(x["success"] for x, _ in pairs), sr_after=sum(y["success"] for _, y in pairs),
+                        cr_before=sum(x["collision"] for x, _ in pairs),
+                        cr_after=sum(y["collision"] for _, y in pairs),
+                        only_before=only_b, only_after=only_a, mcnemar_p=mcnemar_p(only_b, only_a)))
+    return out
+
+
+def paired_markdown(before: list[dict], after: list[dict]) -> str:
+    """`paired` as a Markdown table, a cell named by what varies across the sweep (bin, objects, arrangement,
+    motion, speed) and its method."""
+    rows = paired(before, after)
+    if not rows:
+        return "(no trial is in both runs)\n"
+    cells = [json.loads(r["cell"]) for r in rows if r["cell"] != "all"]
+    varying = [k for k in ("bin", "objects", "arrangement", "motion", "speed")
+               if len({json.dumps(c.get(k)) for c in cells}) > 1]
+    methods = {r["method"] for r in rows if r["method"] != "all"}
+
+    def name(r):
+        if r["cell"] == "all":
+            return "**all**"
+        c = json.loads(r["cell"])
+        parts = [("varying" if isinstance(c.get(k), list) else SPEED_NAMES.get(round(c[k], 2), f"{c[k]} m/s"))
+                 if k == "speed" else SCENE_NAMES.get(c.get(k), c.get(k)) if k == "motion" else str(c.get(k))
+                 for k in varying]
+        if len(methods) > 1:
+            parts.append(METHOD_NAMES.get(r["method"], r["method"]))
+        return ", ".join(parts) or METHOD_NAMES.get(r["method"], r["method"])
+
+    out = ["| cell | n | picked before | picked after | only before | only after | McNemar p | "
+           "collided before | collided after |", "|" + " --- |" * 9]
+    for r in rows:
+        out.append(f"| {name(r)} | {r['n']} | {r['sr_before']} | {r['sr_after']} | {r['only_before']} | "
+                   f"{r['only_after']} | {r['mcnemar_p']:.2g} | {r['cr_before']} | {r['cr_after']} |")
+    return "\n".join(out) + "\n"
+
+
 def failure_counts(rows: list[dict]) -> dict[str, int]:
     c = defaultdict(int)
     for r in rows:

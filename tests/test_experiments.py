@@ -6,7 +6,7 @@ import math
 import pytest
 
 from dbpf_jax.experiments import builtin_configs, load_config, parse_config
-from dbpf_jax.results import ResultStore, summarize, table_markdown
+from dbpf_jax.results import ResultStore, mcnemar_p, paired, paired_markdown, summarize, table_markdown
 
 
 def test_builtin_configs_are_the_papers_grids():
@@ -92,6 +92,27 @@ def test_table3_layout_for_one_bin_of_its_grid():
         sr = f"{100 * min(i + 1, 4) / 4:.0f}%"
         assert f"| {c.arrangement.capitalize()} | {spn} | {sr} | 5.0 ± 0.0 | 0% |" in md
     assert len(neat) == 4 and md.count("| Neat |") == 4 and md.count("| Cluttered |") == 4
+
+
+def test_paired_comparison_counts_by_trial_and_refuses_other_seeds():
+    """Two runs of one sweep compared trial by trial: hand-counted discordant pairs, the exact McNemar p (closed
+    form: 2 * sum_{i<=2} C(7, i) / 2^7), trials of one run only left out, other seeds refused."""
+    cfg = load_config("table3")
+    a, b = cfg.cells[0], cfg.cells[1]
+    before = [_row(a, "dbpf", t, t < 6, 5.0, t == 0) for t in range(8)] + [_row(b, "dbpf", 0, True, 5.0, False)]
+    after = [_row(a, "dbpf", t, 1 <= t < 2 or t >= 6, 5.0, False) for t in range(9)]  # trial 8: after only
+    rows = paired(before, after)
+    assert [r["cell"] for r in rows] == [a.key, "all"]
+    r = rows[0]
+    assert (r["n"], r["sr_before"], r["sr_after"], r["only_before"], r["only_after"]) == (8, 6, 3, 5, 2)
+    assert (r["cr_before"], r["cr_after"]) == (1, 0)
+    assert math.isclose(r["mcnemar_p"], 2 * (1 + 7 + 21) / 2 ** 7)
+    assert mcnemar_p(0, 0) == 1.0 and mcnemar_p(9, 0) == 2 / 2 ** 9 and mcnemar_p(3, 3) == 1.0
+    md = paired_markdown(before, after)
+    assert "| **all** | 8 | 6 | 3 | 5 | 2 |" in md
+    other = [dict(x, seed=x["seed"] + 1) for x in after]
+    with pytest.raises(ValueError, match="seed"):
+        paired(before, other)
 
 
 def test_cli_runs_as_a_module():
