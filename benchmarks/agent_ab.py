@@ -98,14 +98,18 @@ def main():
                    failures={f: sum(r.failure == f for r in res) for f in sorted({r.failure for r in res}) if f},
                    setup_s=round(t1 - t0, 1), run_s=round(t2 - t1, 1), outcomes=ok,
                    collided=[bool(r.collision) for r in res],
-                   total_times=[float(r.total_time) if r.success else None for r in res])
+                   total_times=[float(r.total_time) if r.success else None for r in res],
+                   # the task model's decisions a trial (Alg. 1 on each depth frame; retries after a timeout)
+                   surpass_mean=float(np.mean([r.n_surpass for r in res])),
+                   retry_mean=float(np.mean([r.n_retry for r in res])),
+                   n_surpass=[r.n_surpass for r in res], n_retry=[r.n_retry for r in res])
         if out["variants"]:
             ref = out["variants"][0]["outcomes"]
             b = sum(x and not y for x, y in zip(ref, ok))
             c = sum(y and not x for x, y in zip(ref, ok))
             row["vs_first"] = dict(first_only=b, this_only=c, mcnemar_p=mcnemar_p(b, c))
         out["variants"].append(row)
-        print(json.dumps({k: v for k, v in row.items() if k not in ("outcomes", "collided", "total_times")}), flush=True)
+        print(json.dumps({k: v for k, v in row.items() if k not in ("outcomes", "collided", "total_times", "n_surpass", "n_retry")}), flush=True)
     dest = Path(a.out)
     dest.mkdir(parents=True, exist_ok=True)
     path = dest / f"agent_ab_{a.config}_{a.backend}.json"

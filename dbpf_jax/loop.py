@@ -153,8 +153,13 @@ class Episodes:
         self.cell = cell
 
     # ------------------------------------------------------------------------------------------- results
-    def results(self, metrics, modes_max, n_ticks_run) -> list[TrialResult]:
+    def results(self, metrics, modes_max, n_ticks_run, agent_state=None) -> list[TrialResult]:
+        """One TrialResult an episode from the latched metrics, the furthest mode reached and (when the method
+        has Alg. 1's task state) the task model's decision counters."""
         m = jax.tree_util.tree_map(np.asarray, metrics)
+        ts = getattr(agent_state, "task", None)
+        counts = {k: np.asarray(getattr(ts, k)) for k in ("n_track", "n_surpass", "n_retry")} if ts is not None \
+            else {}
         out = []
         for i in range(len(m.success)):
             succ = bool(m.success[i])
@@ -176,7 +181,9 @@ class Episodes:
             else:
                 why = "no_seal_or_lift"
             out.append(TrialResult(success=succ, total_time=tt, collision=bool(m.collision[i]), failure=why,
-                                   picked_object=int(m.picked[i]) if succ else None, unstable=bool(m.unstable[i])))
+                                   picked_object=int(m.picked[i]) if succ else None, unstable=bool(m.unstable[i]),
+                                   min_env_dist=float(m.min_env_dist[i]) if np.isfinite(m.min_env_dist[i]) else None,
+                                   **{k: int(v[i]) for k, v in counts.items()}))
         return out
 
 
@@ -267,7 +274,7 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
         done = np.asarray(met.success) | np.asarray(met.unstable)
         if done.all():
             break
-    return ep.results(state.tick.metrics, modes_max, k + 1), trace
+    return ep.results(state.tick.metrics, modes_max, k + 1, astate), trace
 
 
 # ----------------------------------------------------------------------------------------- batch runner

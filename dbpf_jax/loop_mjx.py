@@ -329,4 +329,4 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
         if finished:
             break
     c = jax.tree_util.tree_map(lambda x: np.asarray(x)[:B], carry[2])
-    return ep.results(c["env"].tick.metrics, c["mode_max"], int(carry[1])), trace
+    return ep.results(c["env"].tick.metrics, c["mode_max"], int(carry[1]), c["agent"]), trace

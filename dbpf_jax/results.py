@@ -31,6 +31,10 @@ CREATE TABLE IF NOT EXISTS trials (
     failure TEXT NOT NULL,
     picked_object INTEGER,
     unstable INTEGER NOT NULL DEFAULT 0,
+    n_track INTEGER,
+    n_surpass INTEGER,
+    n_retry INTEGER,
+    min_env_dist REAL,
     backend TEXT NOT NULL,
     device TEXT NOT NULL,
     finished_at REAL NOT NULL,
@@ -51,8 +55,10 @@ CREATE TABLE IF NOT EXISTS runs (
 """
 
 FIELDS = ("sweep", "cell", "method", "trial", "seed", "bin", "objects", "arrangement", "motion", "speed",
-          "success", "total_time", "collision", "failure", "picked_object", "unstable", "backend", "device",
-          "finished_at")
+          "success", "total_time", "collision", "failure", "picked_object", "unstable", "n_track", "n_surpass",
+          "n_retry", "min_env_dist", "backend", "device", "finished_at")
+# columns added after the first databases were written: a database without them gains them (NULL) when opened
+ADDED_COLUMNS = {"n_track": "INTEGER", "n_surpass": "INTEGER", "n_retry": "INTEGER", "min_env_dist": "REAL"}
 
 
 class ResultStore:
@@ -64,6 +70,9 @@ class ResultStore:
         self.db = sqlite3.connect(str(self.path), timeout=30)
         self.db.executescript(SCHEMA)
         self.db.commit()
+
+    def _columns(self) -> set[str]:
+        return {r[1] for r in self.db.execute("PRAGMA table_info(trials)")}
 
     def __enter__(self):
         return self
@@ -80,6 +89,11 @@ class ResultStore:
 
     def add(self, rows: list[dict]) -> None:
         """Insert finished trials in one transaction (a re-run of a done trial is ignored)."""
+        have = self._columns()  # a database from before ADDED_COLUMNS gains them here (reading leaves it as it is)
+        with self.db:
+            for name, kind in ADDED_COLUMNS.items():
+                if name not in have:
+                    self.db.execute(f"ALTER TABLE trials ADD COLUMN {name} {kind}")
         now = time.time()
         vals = []
         for r in rows:
@@ -98,7 +112,9 @@ class ResultStore:
                              peak_memory_mb, note))
 
     def rows(self, sweep: str | None = None) -> list[dict]:
-        q = f"SELECT {', '.join(FIELDS)} FROM trials" + (" WHERE sweep = ?" if sweep else "") + \
+        have = self._columns()
+        cols = [f if f in have else f"NULL AS {f}" for f in FIELDS]  # an older database: its missing columns None
+        q = f"SELECT {', '.join(cols)} FROM trials" + (" WHERE sweep = ?" if sweep else "") + \
             " ORDER BY sweep, cell, method, trial"
         cur = self.db.execute(q, (sweep,) if sweep else ())
         return [dict(zip(FIELDS, r)) for r in cur]
@@ -274,6 +290,30 @@ def paired_markdown(before: list[dict], after: list[dict]) -> str:
     for r in rows:
         out.append(f"| {name(r)} | {r['n']} | {r['sr_before']} | {r['sr_after']} | {r['only_before']} | "
                    f"{r['only_after']} | {r['mcnemar_p']:.2g} | {r['cr_before']} | {r['cr_after']} |")
+    return "\n".join(out) + "\n"
+
+
+def task_markdown(rows: list[dict]) -> str:
+    """What the task model did, per method: mean Track and Surpass decisions and retries a trial, picked and
+    failed trials apart, and the median closest approach to the environment. Empty when no row has the counters
+    (a database written before they were recorded)."""
+    rows = [r for r in rows if r.get("n_surpass") is not None]
+    if not rows:
+        return ""
+
+    def mean(xs):
+        return f"{sum(xs) / len(xs):.1f}" if xs else "-"
+
+    out = ["| Method | trials | Track a trial (picked / failed) | Surpass a trial (picked / failed) | "
+           "retries a trial (picked / failed) | closest approach, median (mm) |", "|" + " --- |" * 6]
+    for m in sorted({r["method"] for r in rows}, key=lambda m: list(METHOD_NAMES).index(m)):
+        sel = [r for r in rows if r["method"] == m]
+        cols = []
+        for k in ("n_track", "n_surpass", "n_retry"):
+            cols.append(" / ".join(mean([r[k] for r in sel if bool(r["success"]) == ok]) for ok in (True, False)))
+        d = sorted(r["min_env_dist"] for r in sel if r["min_env_dist"] is not None)
+        cols.append(f"{1000 * d[len(d) // 2]:.0f}" if d else "-")
+        out.append(f"| {METHOD_NAMES.get(m, m)} | {len(sel)} | " + " | ".join(cols) + " |")
     return "\n".join(out) + "\n"
 
 

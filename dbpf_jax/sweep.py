@@ -25,6 +25,12 @@ class TrialResult:
     failure: str  # "" on success, else e.g. "timeout", "collision", "unstable", "seal"
     picked_object: int | None
     unstable: bool = False
+    # what the task model did (None for a method without Alg. 1's task state, e.g. a baseline): depth frames
+    # decided Track and Surpass, and Approach or Pick attempts that timed out (back to Observe)
+    n_track: int | None = None
+    n_surpass: int | None = None
+    n_retry: int | None = None
+    min_env_dist: float | None = None  # smallest robot-environment distance over the episode (m; < 0: contact)
 
 
 # run_batch(cells, methods, seeds) -> one TrialResult per episode (three lists of equal length). A runner may
@@ -103,6 +109,8 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
                                          speed=json.dumps(c.speed), success=int(r.success),
                                          total_time=r.total_time, collision=int(r.collision), failure=r.failure,
                                          picked_object=r.picked_object, unstable=int(r.unstable),
+                                         n_track=r.n_track, n_surpass=r.n_surpass, n_retry=r.n_retry,
+                                         min_env_dist=r.min_env_dist,
                                          backend=backend, device=device))
                     store.add(rows)
                     ran += len(rows)

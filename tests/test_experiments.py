@@ -115,6 +115,38 @@ def test_paired_comparison_counts_by_trial_and_refuses_other_seeds():
         paired(before, other)
 
 
+def test_store_adds_the_task_columns_to_an_older_database(tmp_path):
+    """A database written before the task counters existed gains them (NULL for its rows) and takes new rows;
+    the report's task table counts by hand."""
+    import sqlite3
+
+    from dbpf_jax.results import FIELDS, SCHEMA, task_markdown
+
+    db = tmp_path / "old.sqlite"
+    old_schema = "\n".join(ln for ln in SCHEMA.splitlines()
+                           if not ln.strip().startswith(("n_track", "n_surpass", "n_retry", "min_env_dist")))
+    con = sqlite3.connect(db)
+    con.executescript(old_schema)
+    cell = parse_config({}).cells[0]
+    old_fields = [f for f in FIELDS if f not in ("n_track", "n_surpass", "n_retry", "min_env_dist")]
+    r0 = {**_row(cell, "dbpf", 0, True, 4.0, False), "finished_at": 0.0}
+    con.execute(f"INSERT INTO trials ({', '.join(old_fields)}) VALUES ({', '.join('?' * len(old_fields))})",
+                [r0[f] for f in old_fields])
+    con.commit()
+    con.close()
+    with ResultStore(db) as s:  # reading an older database reads it as it is, and leaves it so
+        assert s.rows("t")[0]["n_surpass"] is None and s.rows("t")[0]["success"] == 1
+    assert "n_surpass" not in {r[1] for r in sqlite3.connect(db).execute("PRAGMA table_info(trials)")}
+    with ResultStore(db) as s:
+        s.add([{**_row(cell, "dbpf", t, t == 1, 4.0, False), "n_track": 3 + t, "n_surpass": 2 * t, "n_retry": t,
+                "min_env_dist": 0.01 * t} for t in (1, 2, 3)])
+        rows = s.rows("t")
+    assert [r["n_surpass"] for r in rows] == [None, 2, 4, 6]
+    md = task_markdown(rows)  # picked: trial 1; failed: trials 2 and 3
+    assert "| Ours-Full | 3 | 4.0 / 5.5 | 2.0 / 5.0 | 1.0 / 2.5 | 20 |" in md
+    assert task_markdown(rows[:1]) == ""
+
+
 def test_cli_runs_as_a_module():
     """`python -m dbpf_jax.cli` (the GPU script's entry point) runs the CLI: a bad config is reported, exit 2."""
     import subprocess

@@ -13,7 +13,7 @@ def add_arguments(p):
 def main(args) -> int:
     from pathlib import Path
 
-    from dbpf_jax.results import ResultStore, box_plots, failure_counts, table_markdown
+    from dbpf_jax.results import ResultStore, box_plots, failure_counts, table_markdown, task_markdown
 
     if not Path(args.db).exists():
         raise SystemExit(f"db: no such file {args.db!r}")
@@ -28,6 +28,10 @@ def main(args) -> int:
             fc = failure_counts(rows)
             if fc:
                 parts.append("Failures: " + ", ".join(f"{k} {v}" for k, v in fc.items()) + "\n")
+            tm = task_markdown(rows)
+            if tm:
+                parts.append("Task model (Alg. 1's decisions on depth frames, retries after a timed-out Approach or "
+                             "Pick):\n\n" + tm)
         for r in store.runs():
             if r["sweep"] in sweeps and r["wall_s"] is not None:
                 parts.append(f"Run of {r['sweep']}: {r['trials_run']} trials in {r['wall_s']:.0f} s on "
