@@ -8,6 +8,7 @@ decision with its reason by Alg. 1's order of tests: too few points (N_pcl <= N_
 
     python benchmarks/task_trace.py --config table1 --methods dbpf,dbpf-no-rs --trials 10,15,26 \
         --out benchmarks/results/cpu
+    python benchmarks/task_trace.py --config table1 --methods dbpf --variant task.max_surpass=3 --trials ...
 """
 import argparse
 import json
@@ -37,15 +38,24 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     _track.add_args(ap)
     ap.add_argument("--methods", default="dbpf,dbpf-no-rs", help="comma-separated methods, each run on the trials")
-    ap.add_argument("--out", required=True, help="folder for task_trace_<config>_cpu.json")
+    ap.add_argument("--variant", default="base",
+                    help="controller overrides as in agent_ab.py, e.g. task.max_surpass=3 (default: none)")
+    ap.add_argument("--out", required=True, help="folder for task_trace_<config>[_<variant>]_cpu.json")
     a = ap.parse_args(argv)
+
+    import dataclasses
+
+    from agent_ab import apply_overrides
 
     from dbpf_jax import loop, task
 
-    cfg, cell, trials, ep = _track.episodes(a)
+    cfg, cell, trials = _track.cell_trials(a)
+    lc = loop.LoopConfig.quality("full")
+    ep = loop.Episodes(cell, "cpu", dataclasses.replace(lc, agent=apply_overrides(lc.agent, a.variant)))
     tc = ep.cfg.agent.task
     decide_from = {int(task.Mode.OBSERVE), int(task.Mode.TRACK), int(task.Mode.SURPASS)}
-    out = dict(config=a.config, cell=cell.label(), trials=trials, n_min=tc.n_min, m_min=tc.m_min, methods={})
+    out = dict(config=a.config, cell=cell.label(), trials=trials, variant=a.variant, n_min=tc.n_min, m_min=tc.m_min,
+               methods={})
     for method in a.methods.split(","):
         t0 = time.perf_counter()
         seeds = [cfg.trial_seed(cell, method, i) for i in trials]
@@ -84,7 +94,8 @@ def main(argv=None) -> int:
                               retries=sum(r["n_retry"] for r in rows))), flush=True)
     dest = Path(a.out)
     dest.mkdir(parents=True, exist_ok=True)
-    path = dest / f"task_trace_{a.config}_cpu.json"
+    tag = "" if a.variant == "base" else "_" + "".join(ch if ch.isalnum() else "_" for ch in a.variant)
+    path = dest / f"task_trace_{a.config}{tag}_cpu.json"
     path.write_text(json.dumps(out, indent=1))
     print("wrote", path)
     return 0
