@@ -164,7 +164,8 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
     def init(q: jax.Array, key: jax.Array) -> DBPFState:
         k1, k2 = jax.random.split(key)
         none = task.Perception(fresh=jnp.asarray(False), found=jnp.asarray(False), s_opt=jnp.eye(4),
-                               n_points=jnp.asarray(0, jnp.int32), m_tam=jnp.asarray(0.0))
+                               n_points=jnp.asarray(0, jnp.int32), m_tam=jnp.asarray(0.0),
+                               target_seen=jnp.asarray(False))
         return DBPFState(kf=predict.init(cfg.kalman), task=task.init_task(), ctrl=c_init(q, k1), perception=none,
                          key=k2, n_frames=jnp.asarray(0, jnp.int32), n_empty=jnp.asarray(0, jnp.int32))
 
@@ -194,7 +195,8 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
             m_tam = jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0)  # no-TAM: Alg. 1 has no TAM test
             found = s.found & kf.initialized
             return task.Perception(fresh=jnp.asarray(True), found=found, s_opt=s.T_opt, n_points=out.n_points,
-                                   m_tam=m_tam)
+                                   m_tam=m_tam, target_seen=task.target_seen(s.usable, out.candidates.position, state.task,
+                                                                        r, tc))
 
         def skip(_):
             return state.perception.replace(fresh=jnp.asarray(False))

@@ -51,6 +51,10 @@ class TaskConfig:
         max_surpass: consecutive Surpass decisions after which the tracked target is given up, so the next
             good view is accepted without Alg. 1's shift test (the tracked object may have left the view for good).
         region_x: the picking region along world x (m); the bin centre must be inside to leave Wait.
+        shift_needs_loss: Alg. 1's shift test reads as the FOV limitation it stands for: a jump of the chosen
+            pose counts only when no usable candidate of the frame lies within ||r|| + eps_shift of the tracked
+            target (the tracked object is out of view); a jump while it is still seen is a change of choice and
+            is tracked. False (default): the paper's test as written, any jump.
     """
 
     n_min: int = 1024
@@ -70,6 +74,7 @@ class TaskConfig:
     seal_timeout: float = 1.0
     max_surpass: int = 10
     region_x: tuple[float, float] = (-0.35, 0.35)
+    shift_needs_loss: bool = False
 
     def __post_init__(self):
         for f in ("eps_shift", "sigma_scale", "d_thr", "standoff", "observe_height", "alpha_v", "lift",
@@ -142,6 +147,7 @@ class Perception:
     s_opt: jax.Array  # (4, 4) selected suction pose, world frame, at the frame's time
     n_points: jax.Array  # () int32 valid points of the cropped cloud
     m_tam: jax.Array  # () the TAM part of M(s_opt) used by Alg. 1
+    target_seen: jax.Array  # () bool: a usable candidate lies within ||r|| + eps_shift of the tracked target
 
 
 @flax.struct.dataclass
@@ -178,11 +184,19 @@ def _shift(T, d):
     return T.at[:3, 3].add(d)
 
 
+def target_seen(usable: jax.Array, positions: jax.Array, st: TaskState, r: jax.Array, cfg: TaskConfig) -> jax.Array:
+    """Whether the tracked target is still in view: a usable candidate (usable (N,) bool, positions (N, 3)) lies
+    within ||r|| + eps_shift of it (Alg. 1's shift threshold). False with no tracked target."""
+    d = jnp.linalg.norm(positions - st.s_prev[:3, 3], axis=-1)
+    return st.has_prev & jnp.any(usable & (d < jnp.linalg.norm(r) + cfg.eps_shift))
+
+
 def resight(cfg: TaskConfig, p: Perception, s_prev: jax.Array, has_prev: jax.Array, r: jax.Array):
     """Alg. 1: Track if the view is good, else Surpass.
 
     Good view: enough points (N_pcl > N_min), no jump of the chosen pose (||r(s_opt) - r(s_{t-1})|| <
-    ||r|| + eps_shift; skipped for the first choice) and M (TAM part) > M_min. s_prev is the tracked target
+    ||r|| + eps_shift; skipped for the first choice, and with `shift_needs_loss` while the tracked target is still
+    seen) and M (TAM part) > M_min. s_prev is the tracked target
     carried with the estimated bin to now, so a Surpass target does not compound frame after frame.
 
     Returns:
@@ -190,6 +204,8 @@ def resight(cfg: TaskConfig, p: Perception, s_prev: jax.Array, has_prev: jax.Arr
     """
     shift = jnp.linalg.norm(p.s_opt[:3, 3] - s_prev[:3, 3])
     consistent = jnp.logical_or(~has_prev, shift < jnp.linalg.norm(r) + cfg.eps_shift)
+    if cfg.shift_needs_loss:  # a jump while the tracked object is still seen is a change of choice, not lost view
+        consistent = consistent | p.target_seen
     track = p.found & (p.n_points > cfg.n_min) & consistent & (p.m_tam > cfg.m_min)
     s_track = _shift(p.s_opt, r)
     s_surpass = _shift(s_prev, cfg.sigma_scale * r + r)

@@ -7,16 +7,16 @@ import pytest
 
 from dbpf_jax.poses import suction_pose
 from dbpf_jax.task import (Ablation, Mode, Perception, TaskConfig, TaskInputs, init_task, resight,
-                           scaled_n_min, task_step)
+                           scaled_n_min, target_seen, task_step)
 
 CFG = TaskConfig(n_min=100)
 S_OPT = suction_pose(jnp.array([0.5, 0.0, 0.1]), jnp.array([0.0, 0.0, 1.0]))
 R = jnp.array([0.02, 0.0, 0.0])
 
 
-def perc(n=500, m=0.6, s=S_OPT, found=True, fresh=True):
+def perc(n=500, m=0.6, s=S_OPT, found=True, fresh=True, seen=False):
     return Perception(fresh=jnp.asarray(fresh), found=jnp.asarray(found), s_opt=s,
-                      n_points=jnp.asarray(n, jnp.int32), m_tam=jnp.asarray(m))
+                      n_points=jnp.asarray(n, jnp.int32), m_tam=jnp.asarray(m), target_seen=jnp.asarray(seen))
 
 
 def test_resight_tracks_a_good_view():
@@ -33,6 +33,32 @@ def test_resight_surpasses_each_poor_observation():
         track, s = resight(CFG, p, prev, jnp.asarray(True), R)
         assert not bool(track)
         np.testing.assert_allclose(s[:3, 3], prev[:3, 3] + 1.3 * R + R, atol=1e-6)
+
+
+def test_shift_needs_loss_tracks_a_change_of_choice_while_the_target_is_seen():
+    """With `shift_needs_loss`, a jump of the chosen pose is a FOV limitation only when the tracked object is out of
+    view: seen, the new choice is tracked; not seen, Surpass as before. The other two tests are unchanged, and the
+    default is the paper's test as written."""
+    prev = S_OPT.at[:3, 3].add(jnp.array([0.01, 0.0, 0.0]))
+    far = S_OPT.at[:3, 3].add(jnp.array([0.0, 0.2, 0.0]))
+    loss = TaskConfig(n_min=100, shift_needs_loss=True)
+    track, s = resight(loss, perc(s=far, seen=True), prev, jnp.asarray(True), R)
+    assert bool(track)
+    np.testing.assert_allclose(s[:3, 3], far[:3, 3] + R, atol=1e-6)
+    assert not bool(resight(loss, perc(s=far, seen=False), prev, jnp.asarray(True), R)[0])
+    assert not bool(resight(CFG, perc(s=far, seen=True), prev, jnp.asarray(True), R)[0])  # default: any jump
+    for p in (perc(n=50, seen=True), perc(m=0.1, seen=True)):  # occlusion and oblique view still Surpass
+        assert not bool(resight(loss, p, prev, jnp.asarray(True), R)[0])
+
+
+def test_target_seen_counts_usable_candidates_near_the_tracked_target():
+    st = init_task().replace(s_prev=S_OPT, has_prev=jnp.asarray(True))
+    t = S_OPT[:3, 3]
+    pos = jnp.stack([t + jnp.array([0.0, 0.069, 0.0]), t + jnp.array([0.0, 0.071, 0.0]), t + 0.3])
+    # threshold ||r|| + eps_shift = 0.02 + 0.05: only the first lies inside, and only if usable
+    assert bool(target_seen(jnp.array([True, True, True]), pos, st, R, CFG))
+    assert not bool(target_seen(jnp.array([False, True, True]), pos, st, R, CFG))
+    assert not bool(target_seen(jnp.array([True, True, True]), pos, st.replace(has_prev=jnp.asarray(False)), R, CFG))
 
 
 def test_scaled_n_min():

@@ -220,7 +220,8 @@ def make_baseline(name: str, cfg, params, scorer, planner=None, bc: BaselineConf
     def init(q: jax.Array, key: jax.Array) -> BaselineState:
         q = jnp.asarray(q, jnp.float32)
         none = task.Perception(fresh=jnp.asarray(False), found=jnp.asarray(False), s_opt=jnp.eye(4),
-                               n_points=jnp.asarray(0, jnp.int32), m_tam=jnp.asarray(0.0))
+                               n_points=jnp.asarray(0, jnp.int32), m_tam=jnp.asarray(0.0),
+                               target_seen=jnp.asarray(False))
         z = jnp.asarray(0, jnp.int32)
         plan = Plan(q=jnp.broadcast_to(q, (n_traj, 7)), qd=jnp.zeros((n_traj, 7)), n=z, i=z,
                     wp=jnp.zeros((n_wp, 7)), n_wp=z, ok=jnp.asarray(False), n_plans=z, n_failed=z)
@@ -270,7 +271,8 @@ def make_baseline(name: str, cfg, params, scorer, planner=None, bc: BaselineConf
             if name == "spa":
                 found = found & sense_ok
             p = task.Perception(fresh=jnp.asarray(True), found=found, s_opt=s.T_opt, n_points=out.n_points,
-                                m_tam=jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0))
+                                m_tam=jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0),
+                                target_seen=task.target_seen(s.usable, out.candidates.position, state.task, r, tc))
             return p, q_goal, ok
 
         def skip(_):
