@@ -109,7 +109,8 @@ def main():
             c = sum(y and not x for x, y in zip(ref, ok))
             row["vs_first"] = dict(first_only=b, this_only=c, mcnemar_p=mcnemar_p(b, c))
         out["variants"].append(row)
-        print(json.dumps({k: v for k, v in row.items() if k not in ("outcomes", "collided", "total_times", "n_surpass", "n_retry")}), flush=True)
+        per_trial = ("outcomes", "collided", "total_times", "n_surpass", "n_retry")
+        print(json.dumps({k: v for k, v in row.items() if k not in per_trial}), flush=True)
     dest = Path(a.out)
     dest.mkdir(parents=True, exist_ok=True)
     path = dest / f"agent_ab_{a.config}_{a.backend}.json"

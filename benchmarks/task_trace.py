@@ -65,9 +65,8 @@ def main(argv=None) -> int:
         modes = np.stack([x["mode"] for x in trace])  # (ticks, B), after each tick's step
         rows = []
         for i, (trial, r) in enumerate(zip(trials, results)):
-            n = len(t)  # the trace runs on until the batch ends; a trial that is done stays in DONE
-            surpass = []
-            for k in range(1, n):
+            surpass = []  # the trace runs on until the batch ends; a trial that is done stays in DONE
+            for k in range(1, len(t)):
                 if k % ep.cfg.agent.depth_every or modes[k - 1, i] not in decide_from:
                     continue
                 if modes[k, i] != task.Mode.SURPASS or not bool(trace[k]["found"][i]):
@@ -77,7 +76,7 @@ def main(argv=None) -> int:
                 why = "points" if n_pts <= tc.n_min else "tam" if m_tam <= tc.m_min else "shift"
                 surpass.append(dict(t=round(float(t[k]), 2), why=why, n_points=n_pts, m_tam=round(m_tam, 3),
                                     shift_mm=round(1000 * shift, 1)))
-            seg = segments(t[:n], modes[:n, i])
+            seg = segments(t, modes[:, i])
             first_app = next((s for name, s, _ in seg if name == "APPROACH"), None)
             rows.append(dict(trial=trial, seed=seeds[i], success=r.success, failure=r.failure,
                              total_time=r.total_time, n_track=r.n_track, n_surpass=r.n_surpass, n_retry=r.n_retry,

@@ -194,9 +194,9 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
                                 v_bin, jnp.asarray(tc.alpha_v), pose_ok=clear)
             m_tam = jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0)  # no-TAM: Alg. 1 has no TAM test
             found = s.found & kf.initialized
+            seen = task.target_seen(s.usable, out.candidates.position, state.task, r, tc)
             return task.Perception(fresh=jnp.asarray(True), found=found, s_opt=s.T_opt, n_points=out.n_points,
-                                   m_tam=m_tam, target_seen=task.target_seen(s.usable, out.candidates.position, state.task,
-                                                                        r, tc))
+                                   m_tam=m_tam, target_seen=seen)
 
         def skip(_):
             return state.perception.replace(fresh=jnp.asarray(False))

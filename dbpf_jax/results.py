@@ -274,13 +274,16 @@ def paired_markdown(before: list[dict], after: list[dict]) -> str:
                if len({json.dumps(c.get(k)) for c in cells}) > 1]
     methods = {r["method"] for r in rows if r["method"] != "all"}
 
+    def value(c, k):
+        if k == "speed":
+            return "varying" if isinstance(c[k], list) else SPEED_NAMES.get(round(c[k], 2), f"{c[k]} m/s")
+        return SCENE_NAMES.get(c[k], c[k]) if k == "motion" else str(c[k])
+
     def name(r):
         if r["cell"] == "all":
             return "**all**"
         c = json.loads(r["cell"])
-        parts = [("varying" if isinstance(c.get(k), list) else SPEED_NAMES.get(round(c[k], 2), f"{c[k]} m/s"))
-                 if k == "speed" else SCENE_NAMES.get(c.get(k), c.get(k)) if k == "motion" else str(c.get(k))
-                 for k in varying]
+        parts = [value(c, k) for k in varying]
         if len(methods) > 1:
             parts.append(METHOD_NAMES.get(r["method"], r["method"]))
         return ", ".join(parts) or METHOD_NAMES.get(r["method"], r["method"])

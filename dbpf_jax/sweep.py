@@ -25,8 +25,8 @@ class TrialResult:
     failure: str  # "" on success, else e.g. "timeout", "collision", "unstable", "seal"
     picked_object: int | None
     unstable: bool = False
-    # what the task model did (None for a method without Alg. 1's task state, e.g. a baseline): depth frames
-    # decided Track and Surpass, and Approach or Pick attempts that timed out (back to Observe)
+    # what the task model did (None where a runner does not report it): depth frames decided Track and Surpass,
+    # and Approach or Pick attempts that timed out (back to Observe)
     n_track: int | None = None
     n_surpass: int | None = None
     n_retry: int | None = None

@@ -184,11 +184,16 @@ def _shift(T, d):
     return T.at[:3, 3].add(d)
 
 
+def _shift_limit(cfg: TaskConfig, r: jax.Array) -> jax.Array:
+    """Alg. 1's shift threshold: the bin's look-ahead displacement plus eps_shift."""
+    return jnp.linalg.norm(r) + cfg.eps_shift
+
+
 def target_seen(usable: jax.Array, positions: jax.Array, st: TaskState, r: jax.Array, cfg: TaskConfig) -> jax.Array:
     """Whether the tracked target is still in view: a usable candidate (usable (N,) bool, positions (N, 3)) lies
-    within ||r|| + eps_shift of it (Alg. 1's shift threshold). False with no tracked target."""
+    within the shift threshold of it. False with no tracked target."""
     d = jnp.linalg.norm(positions - st.s_prev[:3, 3], axis=-1)
-    return st.has_prev & jnp.any(usable & (d < jnp.linalg.norm(r) + cfg.eps_shift))
+    return st.has_prev & jnp.any(usable & (d < _shift_limit(cfg, r)))
 
 
 def resight(cfg: TaskConfig, p: Perception, s_prev: jax.Array, has_prev: jax.Array, r: jax.Array):
@@ -203,7 +208,7 @@ def resight(cfg: TaskConfig, p: Perception, s_prev: jax.Array, has_prev: jax.Arr
         (track (), s_tar (4, 4)): s_tar = s_opt + r when tracking, (s_{t-1} + sigma r) + r when surpassing.
     """
     shift = jnp.linalg.norm(p.s_opt[:3, 3] - s_prev[:3, 3])
-    consistent = jnp.logical_or(~has_prev, shift < jnp.linalg.norm(r) + cfg.eps_shift)
+    consistent = jnp.logical_or(~has_prev, shift < _shift_limit(cfg, r))
     if cfg.shift_needs_loss:  # a jump while the tracked object is still seen is a change of choice, not lost view
         consistent = consistent | p.target_seen
     track = p.found & (p.n_points > cfg.n_min) & consistent & (p.m_tam > cfg.m_min)
