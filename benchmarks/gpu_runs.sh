@@ -15,6 +15,8 @@
 #             machine copied to /tmp/parts and this call's .carry*/; put it first. The parts are either a wheel
 #             split by ../shared/device/split.sh (3 calls) or benchmarks/warp_carry.sh's xz tarball of the wheel
 #             without warp-clang.so, Warp's CPU compiler, which a CUDA device never loads (2 calls)
+#   precision benchmarks/matmul_precision.py: FK, spheres, TAMN and MPPI under the default matmul precision and
+#             "highest" (JAX_DEFAULT_MATMUL_PRECISION=float32 before a sweep or ab runs it in true float32)
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500)
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #
@@ -99,8 +101,9 @@ for stage in "$@"; do
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
-    ab)
-      python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" --trials "${AB_TRIALS:-100}" --out "$OUT" \
+    ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call)
+      python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" --trials "${AB_TRIALS:-100}" \
+        --out "$OUT/${AB_NAME:-.}" \
         ${AB_ARGS:---variant base --variant perception.n_focus=0} 2>&1 | grep -v -i warp | tail -8 ;;
     profile)  # the parts of one tick apart, then the whole loop's chunk at LOOP_BATCHES episodes
       # (rows go to $OUT/profile.log as they are measured, so a call cut by its time limit keeps them)
@@ -108,6 +111,8 @@ for stage in "$@"; do
       python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} --chunks 2 \
         --out "$OUT" >> "$OUT/profile.log" 2>&1
       grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;
+    precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
+      python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
       python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT" 2>&1 | tail -3 ;;
     stability)
