@@ -43,6 +43,10 @@ class DBPFConfig:
             surface), the contact pose or backed off along the approach (grasp_backoff, m) are dropped
             (collision.grasp_clearance), unless the bin is out of the collision cost (no-DO). The planner's margin
             eps_env would hold the cup short of them.
+        yaw_options: turns of the tool about a candidate's approach axis the clearance test may try before it
+            drops the candidate (select.select_pose; 1: none, the tool x axis follows p_t's as in the paper;
+            4: 0, +90, -90, 180 deg). The round cup does not care; the wrist camera, 7 cm off the tool axis, does
+            when the target is low by a wall.
         A quarter of the depth frame's candidates are drawn near the tracked target (perception.n_focus), so the
         choice can stay on it: with uniform draws only, the target's object often had no candidate that passed
         the filters, the choice jumped, and Alg. 1 answered Surpass (109 Surpass entries in 32 Table I episodes;
@@ -62,6 +66,7 @@ class DBPFConfig:
     grasp_clearance: float = 0.01
     grasp_backoff: tuple = (0.05, 0.10)
     grasp_depth: float = 0.015
+    yaw_options: int = 1
 
     def __post_init__(self):
         if self.task.n_min > self.intr.width * self.intr.height:
@@ -73,6 +78,8 @@ class DBPFConfig:
             raise ValueError(f"DBPFConfig.grasp_clearance must be in [0, 0.1] m, got {self.grasp_clearance}")
         if not 0.0 <= self.grasp_depth <= 0.1:
             raise ValueError(f"DBPFConfig.grasp_depth must be in [0, 0.1] m, got {self.grasp_depth}")
+        if type(self.yaw_options) is not int or not 1 <= self.yaw_options <= 16:
+            raise ValueError(f"DBPFConfig.yaw_options must be an int in [1, 16], got {self.yaw_options!r}")
         if not all(0.0 < b <= 0.5 for b in self.grasp_backoff):
             raise ValueError(f"DBPFConfig.grasp_backoff entries must be in (0, 0.5] m, got {self.grasp_backoff}")
         if not 0.0 <= self.lookahead <= 2.0:
@@ -191,7 +198,7 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
 
             sp = params.select.replace(w=params.select.w * jnp.array([abl.tam, abl.tam, 1.0, 1.0, 1.0]))
             s = sel.select_pose(sp, scorer, out.candidates, T_tool, state.task.s_prev, state.task.has_prev,
-                                v_bin, jnp.asarray(tc.alpha_v), pose_ok=clear)
+                                v_bin, jnp.asarray(tc.alpha_v), pose_ok=clear, yaw_options=cfg.yaw_options)
             m_tam = jnp.where(abl.tam > 0.5, s.M_tam_opt, 1.0)  # no-TAM: Alg. 1 has no TAM test
             found = s.found & kf.initialized
             seen = task.target_seen(s.usable, out.candidates.position, state.task, r, tc)

@@ -19,6 +19,7 @@ favour it. Weights and these constants are arrays (``SelectParams``), so ablatio
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import flax.struct
 import jax
@@ -134,6 +135,22 @@ def lookup(scores: jax.Array, n: jax.Array, kappa: jax.Array, dirs: jax.Array | 
     return jnp.sum(w * scores, axis=-1)
 
 
+def yaw_turn_angles(n: int) -> list[float]:
+    """n turns about the tool axis, evenly spaced, smallest |angle| first, + before - (rad): 4 -> 0, +90, -90, 180
+    deg."""
+    if n < 1:
+        raise ValueError(f"yaw_options must be >= 1, got {n}")
+    a = [math.remainder(2.0 * math.pi * k / n, 2.0 * math.pi) for k in range(n)]
+    return sorted(a, key=lambda x: (round(abs(x), 9), -x))
+
+
+def _yaw_turns(n: int) -> jax.Array:
+    """(n, 4, 4) rotations about z by yaw_turn_angles(n), to right-multiply a tool pose."""
+    T = [[[math.cos(a), -math.sin(a), 0, 0], [math.sin(a), math.cos(a), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+         for a in yaw_turn_angles(n)]
+    return jnp.asarray(T, jnp.float32)
+
+
 def _check_shapes(cands: Candidates, T_t, T_prev, v_bin) -> None:
     """Shapes are static: a wrong one is a caller's bug, reported at trace time with the field's name."""
     n = cands.position.shape[0] if cands.position.ndim == 2 else -1
@@ -148,7 +165,7 @@ def _check_shapes(cands: Candidates, T_t, T_prev, v_bin) -> None:
 
 def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t: jax.Array,
                 T_prev: jax.Array, has_prev: jax.Array, v_bin: jax.Array, alpha_v: jax.Array,
-                pose_ok=None) -> Selection:
+                pose_ok=None, yaw_options: int = 1) -> Selection:
     """Eq. 4 over a candidate set and its argmax. Pure and jittable; vmap it over episodes.
 
     Args:
@@ -161,6 +178,11 @@ def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t:
         v_bin: (3,) bin velocity (m/s); alpha_v: () approach speed of Eq. 10 (m/s).
         pose_ok: optional candidate tool poses (N, 4, 4) -> (N,) bool; False rows count as invalid (e.g. the
             agent's grasp-clearance test).
+        yaw_options: (static) with pose_ok, how many rotations of the tool about a candidate's approach axis to
+            try, evenly spaced, in the order of the turn they ask of the wrist (4: 0, +90, -90, 180 deg from the
+            x axis of p_t): a candidate takes the first that pose_ok accepts, and is invalid only when none is.
+            The suction cup is round, so only the wrist (its camera, off the tool axis) tells them apart. 1: the
+            x axis of p_t alone, as Eq. 4's candidates are written.
     """
     _check_shapes(cands, T_world_tool_t, T_prev, v_bin)
     finite = (jnp.all(jnp.isfinite(cands.position), -1) & jnp.all(jnp.isfinite(cands.normal), -1)
@@ -171,7 +193,12 @@ def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t:
     U = jnp.where(finite, cands.score, 0.0)
     x_ref = T_world_tool_t[:3, 0]
     S = jax.vmap(lambda p, nn: suction_pose(p, nn, x_ref))(pos, nrm)  # (N, 4, 4)
-    if pose_ok is not None:
+    if pose_ok is not None and yaw_options > 1:
+        S_y = jnp.einsum("nij,yjk->nyik", S, _yaw_turns(yaw_options))  # (N, Y, 4, 4): turned about tool z
+        ok = pose_ok(S_y.reshape(-1, 4, 4)).reshape(S_y.shape[:2])  # (N, Y)
+        S = S_y[jnp.arange(S.shape[0]), jnp.argmax(ok, axis=1)]  # the first accepted turn (or no turn)
+        valid = valid & jnp.any(ok, axis=1)
+    elif pose_ok is not None:
         valid = valid & pose_ok(S)
 
     scores = scorer(jnp.concatenate([T_world_tool_t[None], S], axis=0))  # (N + 1, 128)

@@ -189,3 +189,42 @@ def test_wrong_shapes_are_reported_by_field_name():
                     False, jnp.zeros(3), 0.05)
     with pytest.raises(ValueError, match="v_bin"):
         select_pose(SelectConfig().params(), const_scorer, c, jnp.eye(4), jnp.eye(4), False, jnp.zeros(2), 0.05)
+
+
+def test_yaw_options_turn_a_candidate_the_wrist_test_refuses_and_leave_accepted_ones_as_they_are():
+    # The wrist test accepts a pose only when its tool x axis points along world -y (closed form: the candidate
+    # below a tool whose x is world +x needs the -90 deg turn about its approach axis, which points down).
+    def pose_ok(S):
+        return S[:, 1, 0] < -0.99
+
+    pos = np.array([[0.5, 0.0, 0.1], [0.5, 0.1, 0.1]])
+    c = cands(pos, [0.9, 0.5])
+    T_t = T_tool((0.45, 0.0, 0.4))  # x axis world +x, approach axis -z
+    run = lambda y, ok: select_pose(ONLY_U.params(), const_scorer, c, T_t, jnp.eye(4), False,  # noqa: E731
+                                    jnp.zeros(3), 0.05, pose_ok=ok, yaw_options=y)
+    assert not bool(run(1, pose_ok).found)  # no turn: both refused
+    sel = run(4, pose_ok)
+    assert bool(sel.found) and int(sel.index) == 0 and bool(sel.usable.all())
+    R = np.asarray(sel.T_opt[:3, :3])
+    # a turn of theta about the tool z (world -z) maps x = +x to (cos theta, -sin theta, 0): -y is theta = +90 deg
+    np.testing.assert_allclose(R[:, 0], [0.0, -1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(R[:, 2], [0.0, 0.0, -1.0], atol=1e-6)  # the approach axis is kept
+    np.testing.assert_allclose(sel.T_opt[:3, 3], pos[0], atol=1e-6)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-6)
+    # every turn but 0 accepted: the smallest, +90 deg, is taken
+    sel = run(4, lambda S: S[:, 0, 0] < 0.5)
+    np.testing.assert_allclose(sel.T_opt[:3, 0], [0.0, -1.0, 0.0], atol=1e-6)
+    # with every turn accepted, turn 0 is taken: the same pose as without the search
+    everyone = lambda S: jnp.ones(S.shape[0], bool)  # noqa: E731
+    np.testing.assert_array_equal(run(4, everyone).T_opt, run(1, everyone).T_opt)
+    # no turn accepted: invalid, as without the search
+    assert not bool(run(4, lambda S: jnp.zeros(S.shape[0], bool)).found)
+
+
+def test_yaw_turn_angles_are_ordered_by_the_turn_they_ask():
+    from dbpf_jax.select import yaw_turn_angles
+
+    np.testing.assert_allclose(np.degrees(yaw_turn_angles(4)), [0.0, 90.0, -90.0, 180.0], atol=1e-9)
+    np.testing.assert_allclose(np.degrees(yaw_turn_angles(1)), [0.0])
+    with pytest.raises(ValueError, match="yaw_options"):
+        yaw_turn_angles(0)
