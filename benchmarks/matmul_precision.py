@@ -86,13 +86,12 @@ def main():
         init, step = mppi_bench.make(panda, K)
 
         def ten_steps(q_start, key):  # 10 ticks, each fed the last command (the benchmark's kinematic stand-in)
-            s = init(q_start, key)
-            o, cmds = obs, []
-            for _ in range(10):
+            def tick(carry, _):
+                s, o = carry
                 s, cmd = step(s, o)
-                o = o.replace(q=cmd.q, qd=cmd.qd)
-                cmds.append(cmd.q)
-            return jnp.stack(cmds)
+                return (s, o.replace(q=cmd.q, qd=cmd.qd)), cmd.q
+
+            return jax.lax.scan(tick, (init(q_start, key), obs), None, length=10)[1]
 
         return ten_steps
 
