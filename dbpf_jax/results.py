@@ -239,6 +239,11 @@ def paired(before: list[dict], after: list[dict]) -> list[dict]:
     and a last one over all pairs (cell and method "all"): n pairs, successes and collisions before and after,
     the discordant counts (picked only before, only after) and the exact McNemar p of the success change.
 
+    `discordant_indep` is how many discordant pairs there would be if a trial's two outcomes were independent
+    draws at the two runs' success rates, n (p_b (1 - p_a) + p_a (1 - p_b)) (summed over the cells for "all").
+    Observed discordance near it means the seed does not carry the outcome from one run to the other, so pairing
+    buys no power over two unpaired samples.
+
     Trials present in one run only are left out. A pair whose seeds differ is not the same trial: ValueError."""
     b_by = {(r["sweep"], r["cell"], r["method"], r["trial"]): r for r in before}
     groups = defaultdict(list)
@@ -249,17 +254,24 @@ def paired(before: list[dict], after: list[dict]) -> list[dict]:
                 raise ValueError(f"trial {key}: seed {b_by[key]['seed']} before, {r['seed']} after; "
                                  "the runs are not of the same sweep config")
             groups[(r["cell"], r["method"])].append((b_by[key], r))
+    def indep(pairs):
+        n = len(pairs)
+        pb, pa = sum(bool(x["success"]) for x, _ in pairs) / n, sum(bool(y["success"]) for _, y in pairs) / n
+        return n * (pb * (1 - pa) + pa * (1 - pb))
+
     out = []
     for (cell, method), pairs in sorted(groups.items()) + [(("all", "all"), [p for v in groups.values() for p in v])]:
         if not pairs:
             continue
         only_b = sum(1 for x, y in pairs if x["success"] and not y["success"])
         only_a = sum(1 for x, y in pairs if y["success"] and not x["success"])
+        d_ind = sum(indep(v) for v in groups.values()) if cell == "all" else indep(pairs)
         out.append(dict(cell=cell, method=method, n=len(pairs),
                         sr_before=sum(x["success"] for x, _ in pairs), sr_after=sum(y["success"] for _, y in pairs),
                         cr_before=sum(x["collision"] for x, _ in pairs),
                         cr_after=sum(y["collision"] for _, y in pairs),
-                        only_before=only_b, only_after=only_a, mcnemar_p=mcnemar_p(only_b, only_a)))
+                        only_before=only_b, only_after=only_a, mcnemar_p=mcnemar_p(only_b, only_a),
+                        discordant_indep=d_ind))
     return out
 
 
@@ -289,11 +301,15 @@ def paired_markdown(before: list[dict], after: list[dict]) -> str:
         return ", ".join(parts) or METHOD_NAMES.get(r["method"], r["method"])
 
     out = ["| cell | n | picked before | picked after | only before | only after | McNemar p | "
-           "collided before | collided after |", "|" + " --- |" * 9]
+           "discordant (if independent) | collided before | collided after |", "|" + " --- |" * 10]
     for r in rows:
         out.append(f"| {name(r)} | {r['n']} | {r['sr_before']} | {r['sr_after']} | {r['only_before']} | "
-                   f"{r['only_after']} | {r['mcnemar_p']:.2g} | {r['cr_before']} | {r['cr_after']} |")
-    return "\n".join(out) + "\n"
+                   f"{r['only_after']} | {r['mcnemar_p']:.2g} | {r['only_before'] + r['only_after']} "
+                   f"({r['discordant_indep']:.1f}) | {r['cr_before']} | {r['cr_after']} |")
+    note = ("\nDiscordant: trials picked in one run only. In brackets: their expected number if a trial's two "
+            "outcomes were independent at the two success rates; near it, the seed does not carry the outcome "
+            "and pairing gains no power over two unpaired samples.\n")
+    return "\n".join(out) + "\n" + note
 
 
 def task_markdown(rows: list[dict]) -> str:

@@ -107,12 +107,27 @@ def test_paired_comparison_counts_by_trial_and_refuses_other_seeds():
     assert (r["n"], r["sr_before"], r["sr_after"], r["only_before"], r["only_after"]) == (8, 6, 3, 5, 2)
     assert (r["cr_before"], r["cr_after"]) == (1, 0)
     assert math.isclose(r["mcnemar_p"], 2 * (1 + 7 + 21) / 2 ** 7)
+    # independent draws at 6/8 and 3/8: 8 (6/8 * 5/8 + 3/8 * 2/8) = 4.5 discordant pairs expected
+    assert math.isclose(r["discordant_indep"], 4.5) and math.isclose(rows[1]["discordant_indep"], 4.5)
     assert mcnemar_p(0, 0) == 1.0 and mcnemar_p(9, 0) == 2 / 2 ** 9 and mcnemar_p(3, 3) == 1.0
     md = paired_markdown(before, after)
-    assert "| **all** | 8 | 6 | 3 | 5 | 2 |" in md
+    assert "| **all** | 8 | 6 | 3 | 5 | 2 | 0.45 | 7 (4.5) | 1 | 0 |" in md
     other = [dict(x, seed=x["seed"] + 1) for x in after]
     with pytest.raises(ValueError, match="seed"):
         paired(before, other)
+
+
+def test_paired_independence_expectation_is_summed_over_cells_not_pooled():
+    """Over all cells the expected discordance is the per-cell sum: cell a (8 pairs at 6/8 and 3/8) 4.5, plus
+    cell b (1 pair, picked before only) 1; pooling the rates (7/9, 3/9) would give 48/9."""
+    cfg = load_config("table3")
+    a, b = cfg.cells[0], cfg.cells[1]
+    before = [_row(a, "dbpf", t, t < 6, 5.0, False) for t in range(8)] + [_row(b, "dbpf", 0, True, 5.0, False)]
+    after = [_row(a, "dbpf", t, 1 <= t < 2 or t >= 6, 5.0, False) for t in range(8)] + [
+        _row(b, "dbpf", 0, False, 5.0, False)]
+    rows = {r["cell"]: r for r in paired(before, after)}
+    assert math.isclose(rows[b.key]["discordant_indep"], 1.0)
+    assert math.isclose(rows["all"]["discordant_indep"], 5.5)
 
 
 def test_store_adds_the_task_columns_to_an_older_database(tmp_path):
