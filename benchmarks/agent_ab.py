@@ -79,6 +79,9 @@ def main():
     backend = a.backend if a.backend == "cpu" else f"mjx-{a.mjx_impl}"
     out = dict(config=a.config, cell=cell.label(), method=a.method, trials=a.trials, first=a.first, backend=backend,
                device=str(jax.devices()[0].device_kind), variants=[])
+    dest = Path(a.out)
+    dest.mkdir(parents=True, exist_ok=True)
+    path = dest / f"agent_ab_{a.config}_{a.backend}.json"
     for name, lc in variants:
         t0 = time.perf_counter()
         ep = loop.Episodes(cell, a.backend, lc)
@@ -111,10 +114,7 @@ def main():
         out["variants"].append(row)
         per_trial = ("outcomes", "collided", "total_times", "n_surpass", "n_retry")
         print(json.dumps({k: v for k, v in row.items() if k not in per_trial}), flush=True)
-    dest = Path(a.out)
-    dest.mkdir(parents=True, exist_ok=True)
-    path = dest / f"agent_ab_{a.config}_{a.backend}.json"
-    path.write_text(json.dumps(out, indent=1))
+        path.write_text(json.dumps(out, indent=1))  # after each variant: a call cut by its time limit keeps them
     print("wrote", path)
 
 
