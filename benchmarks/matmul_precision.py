@@ -64,11 +64,18 @@ def main():
     q = jnp.asarray(rng.uniform(panda.q_min, panda.q_max, (N, 7)), jnp.float32)
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "n": N}
 
+    def save():  # after each part: a call cut by its time limit keeps what was measured
+        print(json.dumps(res), flush=True)
+        if args.out:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / "matmul_precision.json").write_text(json.dumps(res, indent=1))
+
     T_d, T_h = _both(lambda: jax.vmap(lambda x: robot.tool_pose(panda, x)), q)
     res["tool_position_mm"] = _stats(T_d[:, :3, 3] - T_h[:, :3, 3], 1e3)
     res["tool_rotation_mrad"] = _stats(_rot_angle(T_d[:, :3, :3], T_h[:, :3, :3]), 1e3)
     S_d, S_h = _both(lambda: jax.vmap(lambda x: robot.sphere_positions(panda, x)), q)
     res["sphere_position_mm"] = _stats(np.linalg.norm(S_d - S_h, axis=-1), 1e3)
+    save()
 
     model = tamn.load_tamn()
     poses = tamn.sample_poses(jax.random.PRNGKey(0), N, model.workspace)
@@ -76,6 +83,7 @@ def main():
     res["tamn_score_abs"] = _stats(y_d - y_h, 1.0)
     valid = y_h.max(-1) > -1.0
     res["tamn_best_direction_changed"] = float(np.mean(y_d.argmax(-1)[valid] != y_h.argmax(-1)[valid]))
+    save()
 
     K = 500
     q0 = np.asarray(robot.Q_HOME, np.float32) + np.array([-0.4, 0, 0, 0, 0, 0, 0], np.float32)
@@ -98,10 +106,7 @@ def main():
     c_d, c_h = _both(make_step, jnp.asarray(q0), jax.random.PRNGKey(0))
     res["mppi_command_mrad_by_tick"] = [float(x) for x in np.abs(c_d - c_h).max(-1) * 1e3]
     res["mppi_step_motion_mrad"] = float(np.abs(np.diff(c_h, axis=0)).max() * 1e3)  # the scale to read it against
-    print(json.dumps(res, indent=1))
-    if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "matmul_precision.json").write_text(json.dumps(res, indent=1))
+    save()
 
 
 if __name__ == "__main__":
