@@ -254,6 +254,7 @@ def paired(before: list[dict], after: list[dict]) -> list[dict]:
                 raise ValueError(f"trial {key}: seed {b_by[key]['seed']} before, {r['seed']} after; "
                                  "the runs are not of the same sweep config")
             groups[(r["cell"], r["method"])].append((b_by[key], r))
+
     def indep(pairs):
         n = len(pairs)
         pb, pa = sum(bool(x["success"]) for x, _ in pairs) / n, sum(bool(y["success"]) for _, y in pairs) / n

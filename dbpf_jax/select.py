@@ -193,13 +193,11 @@ def select_pose(params: SelectParams, scorer, cands: Candidates, T_world_tool_t:
     U = jnp.where(finite, cands.score, 0.0)
     x_ref = T_world_tool_t[:3, 0]
     S = jax.vmap(lambda p, nn: suction_pose(p, nn, x_ref))(pos, nrm)  # (N, 4, 4)
-    if pose_ok is not None and yaw_options > 1:
-        S_y = jnp.einsum("nij,yjk->nyik", S, _yaw_turns(yaw_options))  # (N, Y, 4, 4): turned about tool z
+    if pose_ok is not None:  # (N, Y, 4, 4): turned about tool z (Y = 1: S itself, no product)
+        S_y = jnp.einsum("nij,yjk->nyik", S, _yaw_turns(yaw_options)) if yaw_options > 1 else S[:, None]
         ok = pose_ok(S_y.reshape(-1, 4, 4)).reshape(S_y.shape[:2])  # (N, Y)
         S = S_y[jnp.arange(S.shape[0]), jnp.argmax(ok, axis=1)]  # the first accepted turn (or no turn)
         valid = valid & jnp.any(ok, axis=1)
-    elif pose_ok is not None:
-        valid = valid & pose_ok(S)
 
     scores = scorer(jnp.concatenate([T_world_tool_t[None], S], axis=0))  # (N + 1, 128)
     dirs = tam.directions(scores.shape[-1])

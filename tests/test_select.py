@@ -193,7 +193,7 @@ def test_wrong_shapes_are_reported_by_field_name():
 
 def test_yaw_options_turn_a_candidate_the_wrist_test_refuses_and_leave_accepted_ones_as_they_are():
     # The wrist test accepts a pose only when its tool x axis points along world -y (closed form: the candidate
-    # below a tool whose x is world +x needs the -90 deg turn about its approach axis, which points down).
+    # below a tool whose x is world +x needs the +90 deg turn about its approach axis, which points down).
     def pose_ok(S):
         return S[:, 1, 0] < -0.99
 
