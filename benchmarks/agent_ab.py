@@ -48,6 +48,32 @@ def apply_overrides(cfg, spec: str):
     return cfg
 
 
+def versus(ref: list[bool], ok: list[bool]) -> dict:
+    """Discordant pairs of `ok` against the reference variant's outcomes `ref` and their exact McNemar p."""
+    b = sum(x and not y for x, y in zip(ref, ok))
+    c = sum(y and not x for x, y in zip(ref, ok))
+    return dict(first_only=b, this_only=c, mcnemar_p=mcnemar_p(b, c))
+
+
+def merge(paths: list[str], out: str) -> Path:
+    """One A/B file from the variants of several runs of the same cell, method and trials (each variant run in its
+    own process, e.g. side by side on one GPU), vs_first recomputed against the first file's first variant."""
+    runs = [json.loads(Path(f).read_text()) for f in paths]
+    key = ("config", "cell", "method", "trials", "first", "backend", "device")
+    for f, r in zip(paths[1:], runs[1:]):
+        diff = [k for k in key if r.get(k) != runs[0].get(k)]
+        if diff:
+            raise SystemExit(f"--merge: {f} differs from {paths[0]} in {', '.join(diff)}; allowed only runs of the "
+                             f"same {', '.join(key)}")
+    merged = {k: runs[0][k] for k in key} | dict(variants=[v for r in runs for v in r["variants"]], merged_from=paths)
+    ref = merged["variants"][0]["outcomes"]
+    for v in merged["variants"][1:]:
+        v["vs_first"] = versus(ref, v["outcomes"])
+    dest = Path(out)
+    dest.write_text(json.dumps(merged, indent=1))
+    return dest
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="table1", help="sweep config (built-in name or TOML path)")
@@ -56,12 +82,19 @@ def main():
     ap.add_argument("--trials", type=int, default=16)
     ap.add_argument("--first", type=int, default=0,
                     help="index of the cell's first trial (its seeds: first .. first + trials - 1)")
-    ap.add_argument("--variant", action="append", required=True, help="'base' or 'path=value,...' (repeat)")
+    ap.add_argument("--variant", action="append", help="'base' or 'path=value,...' (repeat)")
     ap.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
     ap.add_argument("--quality", choices=("full", "fast"), default="full")
     ap.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax", help="MJX implementation (--backend mjx)")
-    ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--out", default="benchmarks/results", help="folder for the JSON (with --merge: the file)")
+    ap.add_argument("--merge", nargs="+", metavar="JSON",
+                    help="run nothing: join these A/B files of the same cell and trials into --out")
     a = ap.parse_args()
+    if a.merge:
+        print("wrote", merge(a.merge, a.out))
+        return
+    if not a.variant:
+        raise SystemExit("--variant: allowed 'base' or 'path=value,...', at least one (or --merge)")
 
     import jax
 
@@ -107,10 +140,7 @@ def main():
                    retry_mean=float(np.mean([r.n_retry for r in res])),
                    n_surpass=[r.n_surpass for r in res], n_retry=[r.n_retry for r in res])
         if out["variants"]:
-            ref = out["variants"][0]["outcomes"]
-            b = sum(x and not y for x, y in zip(ref, ok))
-            c = sum(y and not x for x, y in zip(ref, ok))
-            row["vs_first"] = dict(first_only=b, this_only=c, mcnemar_p=mcnemar_p(b, c))
+            row["vs_first"] = versus(out["variants"][0]["outcomes"], ok)
         out["variants"].append(row)
         per_trial = ("outcomes", "collided", "total_times", "n_surpass", "n_retry")
         print(json.dumps({k: v for k, v in row.items() if k not in per_trial}), flush=True)

@@ -10,7 +10,8 @@
 #   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes
 #   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes
 #   stability benchmarks/mjx_stability.py: physics-only blow-ups under physics variants, float32 and float64
-#   ab        benchmarks/agent_ab.py: paired A/B of controller settings on Table I's cell (AB_ARGS: the variants)
+#   ab        benchmarks/agent_ab.py: paired A/B of controller settings on Table I's cell (AB_ARGS: the variants;
+#             or AB_VARIANTS="v1;v2": one process a variant, side by side, joined by agent_ab.py --merge)
 #   warp      join and install warp-lang (MJX's Warp implementation) from the parts that earlier calls of this
 #             machine copied to /tmp/parts and this call's .carry*/; put it first. The parts are either a wheel
 #             split by ../shared/device/split.sh (3 calls) or benchmarks/warp_carry.sh's xz tarball of the wheel
@@ -101,10 +102,24 @@ for stage in "$@"; do
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
-    ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call)
-      python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" --trials "${AB_TRIALS:-100}" \
-        --out "$OUT/${AB_NAME:-.}" \
-        ${AB_ARGS:---variant base --variant perception.n_focus=0} 2>&1 | grep -v -i warp | tail -8 ;;
+    ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call). AB_VARIANTS="v1;v2;..."
+      # runs each variant in its own process at once (AB_ARGS then holds only the rest, e.g. "--config table1"),
+      # so their compiles and batches overlap on the GPU, and joins their files into agent_ab_merged.json
+      if [ -n "${AB_VARIANTS:-}" ]; then
+        IFS=';' read -ra vs <<< "$AB_VARIANTS"; files=()
+        for i in "${!vs[@]}"; do
+          XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" \
+            --trials "${AB_TRIALS:-100}" --out "$OUT/${AB_NAME:-.}/v$i" ${AB_ARGS:-} --variant "${vs[$i]}" \
+            2>&1 | grep -v -i warp | tail -4 | sed -u "s|^|[v$i] |" &
+          files+=("$OUT/${AB_NAME:-.}/v$i/agent_ab_$(sed -E 's/.*--config +([^ ]+).*/\1/;t;s/.*/table1/' <<< "${AB_ARGS:-}")_mjx.json")
+        done
+        wait
+        python3 benchmarks/agent_ab.py --merge "${files[@]}" --out "$OUT/${AB_NAME:-.}/agent_ab_merged.json"
+      else
+        python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" --trials "${AB_TRIALS:-100}" \
+          --out "$OUT/${AB_NAME:-.}" \
+          ${AB_ARGS:---variant base --variant perception.n_focus=0} 2>&1 | grep -v -i warp | tail -8
+      fi ;;
     profile)  # the parts of one tick apart, then the whole loop's chunk at LOOP_BATCHES episodes
       # (rows go to $OUT/profile.log as they are measured, so a call cut by its time limit keeps them)
       python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" --out "$OUT" > "$OUT/profile.log" 2>&1
