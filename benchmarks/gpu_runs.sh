@@ -117,9 +117,9 @@ for stage in "$@"; do
           XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" \
             --trials "${AB_TRIALS:-100}" --out "$OUT/${AB_NAME:-.}/v$i" ${AB_ARGS:-} --variant "${vs[$i]}" \
             2>&1 | grep -v -i warp | tail -4 | sed -u "s|^|[v$i] |" &
-          files+=("$OUT/${AB_NAME:-.}/v$i/agent_ab_$(sed -E 's/.*--config +([^ ]+).*/\1/;t;s/.*/table1/' <<< "${AB_ARGS:-}")_mjx.json")
         done
         wait
+        for i in "${!vs[@]}"; do files+=("$OUT/${AB_NAME:-.}/v$i"/agent_ab_*.json); done  # in variant order
         python3 benchmarks/agent_ab.py --merge "${files[@]}" --out "$OUT/${AB_NAME:-.}/agent_ab_merged.json"
       else
         python3 benchmarks/agent_ab.py --backend mjx --mjx-impl "$(mjx_impl)" --trials "${AB_TRIALS:-100}" \

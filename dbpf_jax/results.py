@@ -260,19 +260,20 @@ def paired(before: list[dict], after: list[dict]) -> list[dict]:
         pb, pa = sum(bool(x["success"]) for x, _ in pairs) / n, sum(bool(y["success"]) for _, y in pairs) / n
         return n * (pb * (1 - pa) + pa * (1 - pb))
 
+    ind = {k: indep(v) for k, v in groups.items()}
+    ind["all", "all"] = sum(ind.values())
     out = []
     for (cell, method), pairs in sorted(groups.items()) + [(("all", "all"), [p for v in groups.values() for p in v])]:
         if not pairs:
             continue
         only_b = sum(1 for x, y in pairs if x["success"] and not y["success"])
         only_a = sum(1 for x, y in pairs if y["success"] and not x["success"])
-        d_ind = sum(indep(v) for v in groups.values()) if cell == "all" else indep(pairs)
         out.append(dict(cell=cell, method=method, n=len(pairs),
                         sr_before=sum(x["success"] for x, _ in pairs), sr_after=sum(y["success"] for _, y in pairs),
                         cr_before=sum(x["collision"] for x, _ in pairs),
                         cr_after=sum(y["collision"] for _, y in pairs),
                         only_before=only_b, only_after=only_a, mcnemar_p=mcnemar_p(only_b, only_a),
-                        discordant_indep=d_ind))
+                        discordant_indep=ind[cell, method]))
     return out
 
 
