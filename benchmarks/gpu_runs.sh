@@ -38,6 +38,8 @@
 # warm machine (Warp's kernels cached) the same pair of batches took 205 s, and one table2 batch of 300 160 s
 # (2026-12-14). A refused start cost 180-195 s of device
 # time each, three times in one session: ask `status` and wait out its none_now line rather than retrying.
+# A call that names kind nvidia-h100-x1 tries only an H100, so a refused start costs 90 s, not 180 s (the H100
+# try, then the H200 try); in a none_now window such a call costs 15 s (2026-12-17).
 #
 # Carry: .whl (mujoco 4.0.1, mujoco-core/studio, mujoco-mjx 3.17.0, glfw, pyopengl, trimesh, ruckig 0.19.4 and, for the
 # baselines' planners, ompl 2.0.1 (4.5 MB); ../shared/device/wheels.sh),
