@@ -54,7 +54,9 @@ class TaskConfig:
         shift_needs_loss: Alg. 1's shift test reads as the FOV limitation it stands for: a jump of the chosen
             pose counts only when no usable candidate of the frame lies within ||r|| + eps_shift of the tracked
             target (the tracked object is out of view); a jump while it is still seen is a change of choice and
-            is tracked. False (default): the paper's test as written, any jump.
+            is tracked. True (default) since the 300-trial GPU A/Bs of 2026-12-17 (benchmarks/README.md,
+            "The shift test as a loss of view"): Table I's cell 80 % -> 90 %, Table III's small neat cell 54 % ->
+            56 % (McNemar p 0.80). False: the paper's test as written, any jump.
     """
 
     n_min: int = 1024
@@ -74,7 +76,7 @@ class TaskConfig:
     seal_timeout: float = 1.0
     max_surpass: int = 10
     region_x: tuple[float, float] = (-0.35, 0.35)
-    shift_needs_loss: bool = False
+    shift_needs_loss: bool = True
 
     def __post_init__(self):
         for f in ("eps_shift", "sigma_scale", "d_thr", "standoff", "observe_height", "alpha_v", "lift",

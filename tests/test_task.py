@@ -37,16 +37,17 @@ def test_resight_surpasses_each_poor_observation():
 
 def test_shift_needs_loss_tracks_a_change_of_choice_while_the_target_is_seen():
     """With `shift_needs_loss`, a jump of the chosen pose is a FOV limitation only when the tracked object is out of
-    view: seen, the new choice is tracked; not seen, Surpass as before. The other two tests are unchanged, and the
-    default is the paper's test as written."""
+    view: seen, the new choice is tracked; not seen, Surpass as before. The other two tests are unchanged.
+    `shift_needs_loss=False` is the paper's test as written: any jump is a Surpass."""
     prev = S_OPT.at[:3, 3].add(jnp.array([0.01, 0.0, 0.0]))
     far = S_OPT.at[:3, 3].add(jnp.array([0.0, 0.2, 0.0]))
-    loss = TaskConfig(n_min=100, shift_needs_loss=True)
+    loss = TaskConfig(n_min=100)  # the default
+    as_written = TaskConfig(n_min=100, shift_needs_loss=False)
     track, s = resight(loss, perc(s=far, seen=True), prev, jnp.asarray(True), R)
     assert bool(track)
     np.testing.assert_allclose(s[:3, 3], far[:3, 3] + R, atol=1e-6)
     assert not bool(resight(loss, perc(s=far, seen=False), prev, jnp.asarray(True), R)[0])
-    assert not bool(resight(CFG, perc(s=far, seen=True), prev, jnp.asarray(True), R)[0])  # default: any jump
+    assert not bool(resight(as_written, perc(s=far, seen=True), prev, jnp.asarray(True), R)[0])  # any jump
     for p in (perc(n=50, seen=True), perc(m=0.1, seen=True)):  # occlusion and oblique view still Surpass
         assert not bool(resight(loss, p, prev, jnp.asarray(True), R)[0])
 
