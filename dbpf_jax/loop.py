@@ -334,4 +334,8 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         return model_key(cell), "dbpf"
 
     run_batch.group = group
+    # what the episodes' outcomes depend on, for the sweep's check that a resumed run adds trials of the same
+    # settings (the MJX implementation is recorded per trial, as the back end)
+    run_batch.settings = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(lc), default=repr)).items()
+                          if k != "mjx_impl"}
     return run_batch, backend, device, batch

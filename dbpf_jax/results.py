@@ -50,7 +50,8 @@ CREATE TABLE IF NOT EXISTS runs (
     device TEXT,
     batch INTEGER,
     peak_memory_mb REAL,
-    note TEXT
+    note TEXT,
+    settings TEXT
 );
 """
 
@@ -59,6 +60,20 @@ FIELDS = ("sweep", "cell", "method", "trial", "seed", "bin", "objects", "arrange
           "n_retry", "min_env_dist", "backend", "device", "finished_at")
 # columns added after the first databases were written: a database without them gains them (NULL) when opened
 ADDED_COLUMNS = {"n_track": "INTEGER", "n_surpass": "INTEGER", "n_retry": "INTEGER", "min_env_dist": "REAL"}
+RUN_FIELDS = ("sweep", "started_at", "finished_at", "wall_s", "trials_run", "backend", "device", "batch",
+              "peak_memory_mb", "note", "settings")  # settings: added later, like ADDED_COLUMNS (in log_run)
+
+
+def settings_diff(before: dict, after: dict, prefix: str = "") -> list[str]:
+    """The dotted paths whose values differ between two nested settings dicts, as 'path: before -> after'."""
+    out = []
+    for k in sorted(set(before) | set(after)):
+        a, b = before.get(k, "(absent)"), after.get(k, "(absent)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += settings_diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} -> {b!r}")
+    return out
 
 
 class ResultStore:
@@ -104,12 +119,25 @@ class ResultStore:
                 f"INSERT OR IGNORE INTO trials ({', '.join(FIELDS)}) VALUES ({', '.join('?' * len(FIELDS))})", vals)
 
     def log_run(self, sweep: str, started_at: float, trials_run: int, backend: str, device: str, batch: int,
-                peak_memory_mb: float | None, note: str = "") -> None:
+                peak_memory_mb: float | None, note: str = "", settings: dict | None = None) -> None:
+        """One row of `runs`; `settings` (the runner's controller and environment settings, JSON) lets a resumed
+        sweep check that it adds trials of the same settings (`last_settings`)."""
         end = time.time()
         with self.db:
-            self.db.execute("INSERT INTO runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            if "settings" not in {r[1] for r in self.db.execute("PRAGMA table_info(runs)")}:
+                self.db.execute("ALTER TABLE runs ADD COLUMN settings TEXT")  # a database from before it
+            self.db.execute(f"INSERT INTO runs ({', '.join(RUN_FIELDS)}) VALUES ({', '.join('?' * len(RUN_FIELDS))})",
                             (sweep, started_at, end, end - started_at, trials_run, backend, device, batch,
-                             peak_memory_mb, note))
+                             peak_memory_mb, note, None if settings is None else json.dumps(settings, sort_keys=True)))
+
+    def last_settings(self, sweep: str) -> dict | None:
+        """The settings of the latest run of `sweep` that added trials and recorded them (None: no such run, e.g.
+        a database from before runs recorded settings)."""
+        if "settings" not in {r[1] for r in self.db.execute("PRAGMA table_info(runs)")}:
+            return None
+        row = self.db.execute("SELECT settings FROM runs WHERE sweep = ? AND trials_run > 0 AND settings IS NOT NULL "
+                              "ORDER BY started_at DESC LIMIT 1", (sweep,)).fetchone()
+        return None if row is None else json.loads(row[0])
 
     def rows(self, sweep: str | None = None) -> list[dict]:
         have = self._columns()

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from dbpf_jax.experiments import Cell, SweepConfig
-from dbpf_jax.results import ResultStore
+from dbpf_jax.results import ResultStore, settings_diff
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,13 +63,19 @@ def pending(cfg: SweepConfig, done: set) -> list[tuple[Cell, str, int]]:
 
 
 def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, backend: str, device: str,
-              progress: bool = True, max_trials: int | None = None, shard: tuple[int, int] | None = None) -> dict:
+              progress: bool = True, max_trials: int | None = None, shard: tuple[int, int] | None = None,
+              allow_changed_settings: bool = False) -> dict:
     """Run every trial of `cfg` not yet in `db`, `batch` episodes at a time; a batch holds trials of one group
     (`run_batch.group`, default one (cell, method)).
 
     shard (i, n): run only the groups whose index in the whole grid's group order is i mod n, so n processes
     started on one database split the grid without overlap (on one GPU, one process's compile then overlaps
     another's episodes). max_trials: at most this many pending trials now (whole batches first).
+
+    A runner may carry `settings` (a JSON-able dict: the controller and environment settings its episodes use);
+    they are recorded with the run, and a sweep resumed with other settings than the last run that added trials
+    is refused (ValueError naming the fields that differ), since its trials would silently mix two controllers.
+    allow_changed_settings: add to it anyway (the run records its own settings).
 
     Returns:
         {"ran": trials run now, "skipped": already done, "wall_s": seconds, "peak_host_mb", "peak_device_mb"}
@@ -80,7 +86,15 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
         raise ValueError(f"shard: allowed (i, n) with 0 <= i < n; got {shard!r}")
     t0 = time.time()
     group = getattr(run_batch, "group", one_cell_and_method)
+    settings = getattr(run_batch, "settings", None)
     with ResultStore(db) as store:
+        before = store.last_settings(cfg.name)
+        if settings is not None and before is not None and not allow_changed_settings:
+            diff = settings_diff(before, settings)
+            if diff:
+                raise ValueError(f"settings: this sweep's trials in {db} ran with other settings than this run's "
+                                 f"({'; '.join(diff[:8])}{'; ...' if len(diff) > 8 else ''}); allowed: the same "
+                                 "settings, a new database, or --allow-changed-settings to mix them knowingly")
         done = store.done(cfg.name)
         todo = pending(cfg, done)
         if shard is not None:
@@ -121,6 +135,6 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
             # the batch the runner really used (it may shrink a batch to fit the device memory)
             used = getattr(run_batch, "batch_used", None) or batch
             store.log_run(cfg.name, t0, ran, backend, device, used, peak_dev or peak_host_memory_mb(),
-                          note=f"pid {os.getpid()}")
+                          note=f"pid {os.getpid()}", settings=settings)
     return {"ran": ran, "skipped": len(done), "wall_s": time.time() - t0, "peak_host_mb": peak_host_memory_mb(),
             "peak_device_mb": peak_device_memory_mb()}

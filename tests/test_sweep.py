@@ -97,3 +97,75 @@ def test_shards_split_the_grid_without_overlap(tmp_path):
         assert len(s.rows(cfg.name)) == 18
     with pytest.raises(ValueError, match="shard"):
         run_sweep(cfg, db, Recorder(), batch=8, backend="test", device="cpu", progress=False, shard=(3, 3))
+
+
+class WithSettings(Recorder):
+    def __init__(self, settings):
+        super().__init__()
+        self.settings = settings
+
+
+def test_a_resumed_sweep_with_other_settings_is_refused(tmp_path):
+    """The runner's settings go into the run's row; a run that would add trials of other settings to the same sweep
+    is refused with the differing fields named, unless allowed; the same settings resume as before."""
+    cfg = parse_config({"scenario": {"objects": [1]}, "method": {"name": ["dbpf"]}, "run": {"trials": 4}})
+    db = str(tmp_path / "r.sqlite")
+    a = {"agent": {"task": {"shift_needs_loss": True, "m_min": 0.3}}, "n_layouts": 8}
+    b = {"agent": {"task": {"shift_needs_loss": False, "m_min": 0.3}}, "n_layouts": 8}
+    run_sweep(cfg, db, WithSettings(a), batch=2, backend="test", device="cpu", progress=False, max_trials=2)
+    with ResultStore(db) as s:
+        assert s.last_settings(cfg.name) == a
+    with pytest.raises(ValueError, match=r"\(agent\.task\.shift_needs_loss: True -> False\); allowed: the same settings"):
+        run_sweep(cfg, db, WithSettings(b), batch=2, backend="test", device="cpu", progress=False)
+    with ResultStore(db) as s:
+        assert len(s.rows(cfg.name)) == 2  # nothing was added
+    assert run_sweep(cfg, db, WithSettings(a), batch=2, backend="test", device="cpu", progress=False,
+                     max_trials=1)["ran"] == 1
+    out = run_sweep(cfg, db, WithSettings(b), batch=2, backend="test", device="cpu", progress=False,
+                    allow_changed_settings=True)
+    assert out["ran"] == 1
+    with ResultStore(db) as s:
+        assert s.last_settings(cfg.name) == b  # the mixed run records its own settings
+        assert s.last_settings("another sweep") is None
+
+
+def test_a_database_from_before_the_settings_column_resumes_and_gains_it(tmp_path):
+    import sqlite3
+
+    from dbpf_jax.results import SCHEMA
+
+    cfg = parse_config({"scenario": {"objects": [1]}, "method": {"name": ["dbpf"]}, "run": {"trials": 3}})
+    db = tmp_path / "old.sqlite"
+    con = sqlite3.connect(db)
+    con.executescript(SCHEMA.replace("    note TEXT,\n    settings TEXT\n", "    note TEXT\n"))
+    con.execute("INSERT INTO runs VALUES ('x', 0, 1, 1, 1, 'test', 'cpu', 1, 0, '')")
+    con.commit()
+    con.close()
+    assert "settings" not in {r[1] for r in sqlite3.connect(db).execute("PRAGMA table_info(runs)")}
+    with ResultStore(db) as s:
+        assert s.last_settings(cfg.name) is None
+    assert run_sweep(cfg, str(db), WithSettings({"k": 1}), batch=3, backend="test", device="cpu",
+                     progress=False)["ran"] == 3
+    with ResultStore(db) as s:
+        assert s.last_settings(cfg.name) == {"k": 1} and len(s.runs()) == 2
+
+
+def test_the_batch_runner_carries_its_settings():
+    """make_batch_runner's settings are the loop config's, JSON round-tripped, without the MJX implementation (the
+    trials' back end column records it): so a changed default of the task model shows up by name."""
+    import dataclasses
+
+    from dbpf_jax.experiments import builtin_configs, load_config
+    from dbpf_jax.loop import LoopConfig, make_batch_runner
+    from dbpf_jax.results import settings_diff
+
+    cfg = load_config(builtin_configs()["table1"])
+    run = make_batch_runner(cfg, backend="cpu", quality="fast", mjx_impl="warp")[0]
+    assert "mjx_impl" not in run.settings
+    assert run.settings["agent"]["task"]["shift_needs_loss"] == LoopConfig.quality("fast").agent.task.shift_needs_loss
+    assert run.settings["n_layouts"] == 2
+    full = make_batch_runner(cfg, backend="cpu", quality="full")[0].settings
+    assert "n_layouts: 8 -> 2" in settings_diff(full, run.settings)
+    assert settings_diff(full, full) == []
+    other = dataclasses.replace(LoopConfig(), n_layouts=3)
+    assert settings_diff(full, {**full, "n_layouts": other.n_layouts}) == ["n_layouts: 8 -> 3"]

@@ -29,6 +29,9 @@ def add_arguments(p):
     p.add_argument("--shard", default=None, metavar="I/N",
                    help="run only every N-th scene group of the grid, from the I-th (0-based): N processes on one "
                         "database split the grid without overlap")
+    p.add_argument("--allow-changed-settings", action="store_true",
+                   help="add to a database whose trials ran with other controller or environment settings (refused "
+                        "by default: the trials of two settings would mix in one table)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -92,8 +95,14 @@ def main(args) -> int:
         backend = "mjx-warp"
     from dbpf_jax.sweep import run_sweep
 
-    out = run_sweep(cfg, args.db, runner, batch=batch, backend=backend, device=device,
-                    progress=not args.no_progress, max_trials=args.max_trials, shard=shard)
+    try:
+        out = run_sweep(cfg, args.db, runner, batch=batch, backend=backend, device=device,
+                        progress=not args.no_progress, max_trials=args.max_trials, shard=shard,
+                        allow_changed_settings=args.allow_changed_settings)
+    except ValueError as e:
+        if str(e).startswith("settings:"):
+            raise SystemExit(str(e)) from None
+        raise
     print(f"{cfg.name}: ran {out['ran']} trials ({out['skipped']} already done) in {out['wall_s']:.1f} s on "
           f"{device} ({backend}, batch {batch}); peak host memory {out['peak_host_mb']:.0f} MB"
           + (f", peak device memory {out['peak_device_mb']:.0f} MB" if out["peak_device_mb"] else ""))
