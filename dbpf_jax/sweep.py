@@ -33,6 +33,10 @@ class TrialResult:
     min_env_dist: float | None = None  # smallest robot-environment distance over the episode (m; < 0: contact)
 
 
+class SettingsChanged(ValueError):
+    """A sweep resumed with other settings than the run that last added trials to it."""
+
+
 # run_batch(cells, methods, seeds) -> one TrialResult per episode (three lists of equal length). A runner may
 # carry `group(cell, method) -> key`: trials with equal keys may share a batch (default: one cell and method).
 BatchRunner = Callable[[Sequence[Cell], Sequence[str], Sequence[int]], list[TrialResult]]
@@ -74,7 +78,7 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
 
     A runner may carry `settings` (a JSON-able dict: the controller and environment settings its episodes use);
     they are recorded with the run, and a sweep resumed with other settings than the last run that added trials
-    is refused (ValueError naming the fields that differ), since its trials would silently mix two controllers.
+    is refused (SettingsChanged, a ValueError naming the fields that differ), since its trials would silently mix two controllers.
     allow_changed_settings: add to it anyway (the run records its own settings).
 
     Returns:
@@ -92,7 +96,7 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
         if settings is not None and before is not None and not allow_changed_settings:
             diff = settings_diff(before, settings)
             if diff:
-                raise ValueError(f"settings: this sweep's trials in {db} ran with other settings than this run's "
+                raise SettingsChanged(f"settings: this sweep's trials in {db} ran with other settings than this run's "
                                  f"({'; '.join(diff[:8])}{'; ...' if len(diff) > 8 else ''}); allowed: the same "
                                  "settings, a new database, or --allow-changed-settings to mix them knowingly")
         done = store.done(cfg.name)

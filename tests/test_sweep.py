@@ -169,3 +169,16 @@ def test_the_batch_runner_carries_its_settings():
     assert settings_diff(full, full) == []
     other = dataclasses.replace(LoopConfig(), n_layouts=3)
     assert settings_diff(full, {**full, "n_layouts": other.n_layouts}) == ["n_layouts: 8 -> 3"]
+
+
+def test_sweep_cli_refuses_other_settings_before_running_a_trial(tmp_path):
+    from dbpf_jax.cli import main as dbpf
+
+    db = str(tmp_path / "r.sqlite")
+    with ResultStore(db) as s:
+        s.log_run("table1", 0.0, 1, "cpu", "cpu", 1, None, settings={"n_layouts": 99})
+    with pytest.raises(SystemExit, match=r"settings: .*n_layouts: 99 -> 2.*--allow-changed-settings"):
+        dbpf(["sweep", "table1", "--db", db, "--backend", "cpu", "--quality", "fast", "--trials", "1",
+              "--no-progress"])
+    with ResultStore(db) as s:
+        assert s.rows("table1") == [] and len(s.runs()) == 1  # refused before any trial ran or was logged

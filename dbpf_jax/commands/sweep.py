@@ -93,16 +93,14 @@ def main(args) -> int:
                                                        quality=args.quality, mjx_impl=args.mjx_impl)
     if backend == "mjx" and args.mjx_impl == "warp":
         backend = "mjx-warp"
-    from dbpf_jax.sweep import run_sweep
+    from dbpf_jax.sweep import SettingsChanged, run_sweep
 
     try:
         out = run_sweep(cfg, args.db, runner, batch=batch, backend=backend, device=device,
                         progress=not args.no_progress, max_trials=args.max_trials, shard=shard,
                         allow_changed_settings=args.allow_changed_settings)
-    except ValueError as e:
-        if str(e).startswith("settings:"):
-            raise SystemExit(str(e)) from None
-        raise
+    except SettingsChanged as e:
+        raise SystemExit(str(e)) from None
     print(f"{cfg.name}: ran {out['ran']} trials ({out['skipped']} already done) in {out['wall_s']:.1f} s on "
           f"{device} ({backend}, batch {batch}); peak host memory {out['peak_host_mb']:.0f} MB"
           + (f", peak device memory {out['peak_device_mb']:.0f} MB" if out["peak_device_mb"] else ""))
