@@ -92,8 +92,8 @@ class ResultStore:
         self.db.executescript(SCHEMA)
         self.db.commit()
 
-    def _columns(self) -> set[str]:
-        return {r[1] for r in self.db.execute("PRAGMA table_info(trials)")}
+    def _columns(self, table: str = "trials") -> set[str]:
+        return {r[1] for r in self.db.execute(f"PRAGMA table_info({table})")}
 
     def __enter__(self):
         return self
@@ -130,7 +130,7 @@ class ResultStore:
         sweep check that it adds trials of the same settings (`last_settings`)."""
         end = time.time()
         with self.db:
-            if "settings" not in {r[1] for r in self.db.execute("PRAGMA table_info(runs)")}:
+            if "settings" not in self._columns("runs"):
                 self.db.execute("ALTER TABLE runs ADD COLUMN settings TEXT")  # a database from before it
             self.db.execute(f"INSERT INTO runs ({', '.join(RUN_FIELDS)}) VALUES ({', '.join('?' * len(RUN_FIELDS))})",
                             (sweep, started_at, end, end - started_at, trials_run, backend, device, batch,
@@ -139,7 +139,7 @@ class ResultStore:
     def last_settings(self, sweep: str) -> dict | None:
         """The settings of the latest run of `sweep` that added trials and recorded them (None: no such run, e.g.
         a database from before runs recorded settings)."""
-        if "settings" not in {r[1] for r in self.db.execute("PRAGMA table_info(runs)")}:
+        if "settings" not in self._columns("runs"):
             return None
         row = self.db.execute("SELECT settings FROM runs WHERE sweep = ? AND trials_run > 0 AND settings IS NOT NULL "
                               "ORDER BY started_at DESC LIMIT 1", (sweep,)).fetchone()
