@@ -61,7 +61,7 @@ FIELDS = ("sweep", "cell", "method", "trial", "seed", "bin", "objects", "arrange
 # columns added after the first databases were written: a database without them gains them (NULL) when opened
 ADDED_COLUMNS = {"n_track": "INTEGER", "n_surpass": "INTEGER", "n_retry": "INTEGER", "min_env_dist": "REAL"}
 RUN_FIELDS = ("sweep", "started_at", "finished_at", "wall_s", "trials_run", "backend", "device", "batch",
-              "peak_memory_mb", "note", "settings")  # settings: added later, like ADDED_COLUMNS (in log_run)
+              "peak_memory_mb", "note", "settings")  # settings: added later, like ADDED_COLUMNS (_run_columns)
 
 
 def settings_diff(before: dict, after: dict, prefix: str = "") -> list[str]:
@@ -108,8 +108,9 @@ class ResultStore:
         cur = self.db.execute("SELECT cell, method, trial FROM trials WHERE sweep = ?", (sweep,))
         return {(c, m, int(t)) for c, m, t in cur}
 
-    def add(self, rows: list[dict]) -> None:
-        """Insert finished trials in one transaction (a re-run of a done trial is ignored)."""
+    def add(self, rows: list[dict], run_id: int | None = None) -> None:
+        """Insert finished trials in one transaction (a re-run of a done trial is ignored); `run_id` (from
+        `start_run`): count them to that run in the same transaction, so a run killed later keeps its count."""
         have = self._columns()  # a database from before ADDED_COLUMNS gains them here (reading leaves it as it is)
         with self.db:
             for name, kind in ADDED_COLUMNS.items():
@@ -123,15 +124,42 @@ class ResultStore:
         with self.db:
             self.db.executemany(
                 f"INSERT OR IGNORE INTO trials ({', '.join(FIELDS)}) VALUES ({', '.join('?' * len(FIELDS))})", vals)
+            if run_id is not None:
+                self.db.execute("UPDATE runs SET trials_run = trials_run + ?, wall_s = ? - started_at WHERE rowid = ?",
+                                (len(rows), now, run_id))
+
+    def _run_columns(self) -> None:
+        if "settings" not in self._columns("runs"):
+            self.db.execute("ALTER TABLE runs ADD COLUMN settings TEXT")  # a database from before it
+
+    def start_run(self, sweep: str, backend: str, device: str, batch: int, note: str = "",
+                  settings: dict | None = None) -> int:
+        """The row of a run that starts now, with its settings (JSON), before any trial: a run killed before its
+        end (TERM, a device call's time limit) keeps them, with the trials counted by `add(..., run_id)`, so a
+        resumed sweep can still check its settings (`last_settings`). Returns the row's id for `finish_run`."""
+        with self.db:
+            self._run_columns()
+            cur = self.db.execute(
+                "INSERT INTO runs (sweep, started_at, trials_run, backend, device, batch, note, settings) "
+                "VALUES (?, ?, 0, ?, ?, ?, ?, ?)",
+                (sweep, time.time(), backend, device, batch, note,
+                 None if settings is None else json.dumps(settings, sort_keys=True)))
+        return cur.lastrowid
+
+    def finish_run(self, run_id: int, batch: int, peak_memory_mb: float | None) -> None:
+        """The end of a run: its finish time and wall time, the batch it really used and its peak memory (a run
+        without them was stopped before its end; its wall time is then to its last stored batch)."""
+        end = time.time()
+        with self.db:
+            self.db.execute("UPDATE runs SET finished_at = ?, wall_s = ? - started_at, batch = ?, peak_memory_mb = ? "
+                            "WHERE rowid = ?", (end, end, batch, peak_memory_mb, run_id))
 
     def log_run(self, sweep: str, started_at: float, trials_run: int, backend: str, device: str, batch: int,
                 peak_memory_mb: float | None, note: str = "", settings: dict | None = None) -> None:
-        """One row of `runs`; `settings` (the runner's controller and environment settings, JSON) lets a resumed
-        sweep check that it adds trials of the same settings (`last_settings`)."""
+        """One whole row of `runs` at once (a run that did not go through `start_run`)."""
         end = time.time()
         with self.db:
-            if "settings" not in self._columns("runs"):
-                self.db.execute("ALTER TABLE runs ADD COLUMN settings TEXT")  # a database from before it
+            self._run_columns()
             self.db.execute(f"INSERT INTO runs ({', '.join(RUN_FIELDS)}) VALUES ({', '.join('?' * len(RUN_FIELDS))})",
                             (sweep, started_at, end, end - started_at, trials_run, backend, device, batch,
                              peak_memory_mb, note, None if settings is None else json.dumps(settings, sort_keys=True)))

@@ -77,8 +77,9 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
     another's episodes). max_trials: at most this many pending trials now (whole batches first).
 
     A runner may carry `settings` (a JSON-able dict: the controller and environment settings its episodes use);
-    they are recorded with the run, and a sweep resumed with other settings than the last run that added trials
-    is refused (SettingsChanged, a ValueError naming the fields that differ), since its trials would silently mix two controllers.
+    they are recorded in the run's row before its first trial (so a run killed mid-way keeps them), and a sweep
+    resumed with other settings than the last run that added trials is refused (SettingsChanged, a ValueError
+    naming the fields that differ), since its trials would silently mix two controllers.
     allow_changed_settings: add to it anyway (the run records its own settings).
 
     Returns:
@@ -113,6 +114,7 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
         for c, m, t in todo:
             groups.setdefault(group(c, m), []).append((c, m, t))
         ran = 0
+        run_id = store.start_run(cfg.name, backend, device, batch, note=f"pid {os.getpid()}", settings=settings)
         try:
             for items in groups.values():
                 for i in range(0, len(items), batch):
@@ -130,7 +132,7 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
                                          n_track=r.n_track, n_surpass=r.n_surpass, n_retry=r.n_retry,
                                          min_env_dist=r.min_env_dist,
                                          backend=backend, device=device))
-                    store.add(rows)
+                    store.add(rows, run_id)
                     ran += len(rows)
                     bar.update(len(rows))
         finally:
@@ -138,7 +140,6 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
             peak_dev = peak_device_memory_mb()
             # the batch the runner really used (it may shrink a batch to fit the device memory)
             used = getattr(run_batch, "batch_used", None) or batch
-            store.log_run(cfg.name, t0, ran, backend, device, used, peak_dev or peak_host_memory_mb(),
-                          note=f"pid {os.getpid()}", settings=settings)
+            store.finish_run(run_id, used, peak_dev or peak_host_memory_mb())
     return {"ran": ran, "skipped": len(done), "wall_s": time.time() - t0, "peak_host_mb": peak_host_memory_mb(),
             "peak_device_mb": peak_device_memory_mb()}

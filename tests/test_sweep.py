@@ -182,3 +182,61 @@ def test_sweep_cli_refuses_other_settings_before_running_a_trial(tmp_path):
               "--no-progress"])
     with ResultStore(db) as s:
         assert s.rows("table1") == [] and len(s.runs()) == 1  # refused before any trial ran or was logged
+
+
+KILLED_RUN = """
+import sys, time
+from dbpf_jax.experiments import parse_config
+from dbpf_jax.sweep import TrialResult, run_sweep
+
+class Runner:
+    settings = {"agent": {"task": {"shift_needs_loss": True}}}
+    calls = 0
+
+    def __call__(self, cells, methods, seeds):
+        Runner.calls += 1
+        if Runner.calls == 2:
+            print("second batch", flush=True)
+            time.sleep(600)  # killed here, after the first batch was stored
+        return [TrialResult(success=True, total_time=1.0, collision=False, failure="", picked_object=0)
+                for _ in seeds]
+
+cfg = parse_config({"scenario": {"objects": [1]}, "method": {"name": ["dbpf"]}, "run": {"trials": 4}})
+run_sweep(cfg, sys.argv[1], Runner(), batch=2, backend="test", device="cpu", progress=False)
+"""
+
+
+def test_a_run_killed_mid_sweep_keeps_its_settings_and_count(tmp_path):
+    """SIGKILL after the first batch (as a TERM to a background sweep or a device call's time limit): the run's row
+    was written before its first trial and counted its stored batch, so the next run with other settings is still
+    refused, and the report shows the run as stopped."""
+    import subprocess
+    import sys
+
+    db = tmp_path / "k.sqlite"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_RUN, str(db)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "second batch"
+    finally:
+        proc.kill()
+        proc.wait()
+    with ResultStore(db) as s:
+        assert len(s.rows("sweep")) == 2
+        (run,) = s.runs()
+        assert run["trials_run"] == 2 and run["finished_at"] is None and run["wall_s"] >= 0
+        assert s.last_settings("sweep") == {"agent": {"task": {"shift_needs_loss": True}}}
+    from dbpf_jax.cli import main as dbpf
+
+    dbpf(["report", str(db), "--out", str(tmp_path / "k.md")])
+    report = (tmp_path / "k.md").read_text()
+    assert "Run of sweep: 2 trials in 0 s on cpu (test, batch 2), stopped before its end" in report
+    cfg = parse_config({"scenario": {"objects": [1]}, "method": {"name": ["dbpf"]}, "run": {"trials": 4}})
+    other = WithSettings({"agent": {"task": {"shift_needs_loss": False}}})
+    with pytest.raises(ValueError, match=r"shift_needs_loss: True -> False"):
+        run_sweep(cfg, str(db), other, batch=2, backend="test", device="cpu", progress=False)
+    out = run_sweep(cfg, str(db), WithSettings({"agent": {"task": {"shift_needs_loss": True}}}), batch=2,
+                    backend="test", device="cpu", progress=False)
+    assert out == {**out, "ran": 2, "skipped": 2}
+    with ResultStore(db) as s:
+        runs = s.runs()
+        assert [r["trials_run"] for r in runs] == [2, 2] and runs[1]["finished_at"] is not None

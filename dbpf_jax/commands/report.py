@@ -37,7 +37,8 @@ def main(args) -> int:
                 parts.append(f"Run of {r['sweep']}: {r['trials_run']} trials in {r['wall_s']:.0f} s on "
                              f"{r['device']} ({r['backend']}, batch {r['batch']}"
                              + (f", peak memory {r['peak_memory_mb']:.0f} MB" if r["peak_memory_mb"] else "")
-                             + ")\n")
+                             + ")" + ("" if r["finished_at"] else ", stopped before its end (wall time to its last "
+                                      "stored batch)") + "\n")
     text = "\n".join(parts)
     print(text)
     if args.out:
