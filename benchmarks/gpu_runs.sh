@@ -26,7 +26,8 @@
 # MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf"; MAX_TRIALS=N runs
 # at most N pending trials (whole batches: size it so they end inside the call); TABLE2_STEM names table2's database;
 # OBJECTS=11 runs only that column of table2; TABLE3_STEM and BINS=large (only that bin) do the same for table3;
-# SHARDS=N splits a sweep's scene groups over N processes on the GPU.
+# SHARDS=N splits a sweep's scene groups over N processes on the GPU. PREALLOCATE=false for a sweep run beside
+# another process (one process alone preallocates XLA's memory pool, which would starve the other).
 # Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
 # a batch takes about as long at 100 episodes as at 300, so size batches to the call: on Warp a batch of 300 takes
 # 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
@@ -79,7 +80,7 @@ sweep() {  # name db-stem [extra sweep args]; SHARDS=N runs N sweep processes on
   local n=${SHARDS:-1} i tag
   for ((i = 0; i < n; i++)); do
     tag=$([ "$n" -gt 1 ] && echo "[shard $i/$n] ")
-    { XLA_PYTHON_CLIENT_PREALLOCATE=$([ "$n" -gt 1 ] && echo false || echo true) \
+    { XLA_PYTHON_CLIENT_PREALLOCATE=${PREALLOCATE:-$([ "$n" -gt 1 ] && echo false || echo true)} \
       /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
         --no-progress --mjx-impl "$(mjx_impl)" ${MAX_TRIALS:+--max-trials $MAX_TRIALS} \
         $([ "$n" -gt 1 ] && echo "--shard $i/$n") "$@" \
