@@ -114,7 +114,7 @@ class Scenario:
     Attributes:
         bin: "small" | "middle" | "large" or (length, width, height) in metres.
         n_objects: 1 .. MAX_OBJECTS objects in the bin.
-        arrangement: "neat" (aligned grid) or "cluttered" (random poses, dropped and settled).
+        arrangement: "neat" (aligned, in shelves) or "cluttered" (random poses, dropped and settled).
         motion: "static" | "constant" | "varying" | "dynamic_to_static" | "disturbed".
         speed: conveyor speed (m/s); (min, max) for "varying".
         seed: object set and layouts.
@@ -283,35 +283,110 @@ def _capsule_x_quat() -> np.ndarray:  # capsule axis (geom z) along the object's
     return np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0])
 
 
+NEAT_GAP = 0.01  # neat: least gap between two objects' footprints, and between a footprint and a wall (m)
+
+
+def _shelves(footprints: np.ndarray, inner: np.ndarray, rows_along: int, across: bool):
+    """Shelf packing of (n, 2) footprints (long, short) into the (2,) interior, or None where they do not fit.
+
+    Shelves run along axis `rows_along` (0: x, 1: y) and stack along the other; an object lies with its long side
+    across its shelf (`across`) or along it. First fit by decreasing depth (FFDH, the classic shelf packer).
+    Returns (shelves: list of lists of object indices, ext: (n, 2) footprint extents in the bin's x, y).
+    """
+    n = len(footprints)
+    ext = np.zeros((n, 2))
+    for i, (a, b) in enumerate(footprints):
+        along, depth = (b, a) if across else (a, b)
+        ext[i, rows_along], ext[i, 1 - rows_along] = along, depth
+    width, room = inner[rows_along], inner[1 - rows_along]
+    shelves, used = [], []
+    for i in sorted(range(n), key=lambda i: -ext[i, 1 - rows_along]):
+        w = NEAT_GAP + ext[i, rows_along]
+        k = next((k for k, u in enumerate(used) if u + w <= width - NEAT_GAP + 1e-12), None)
+        if k is None:
+            if w > width - NEAT_GAP + 1e-12:
+                return None
+            shelves.append([])
+            used.append(0.0)
+            k = len(shelves) - 1
+        shelves[k].append(i)
+        used[k] += w
+    if NEAT_GAP * (len(shelves) + 1) + sum(ext[sh, 1 - rows_along].max() for sh in shelves) > room + 1e-12:
+        return None
+    return shelves, ext
+
+
+def neat_packing(objects: list[dict], inner: np.ndarray):
+    """How `objects` (their sizes as they are) lie neatly in the (2,) interior: aligned with the bin (yaw 0 or
+    90 deg), flat on the floor, in shelves with at least NEAT_GAP between footprints and walls.
+
+    Of the four shelf packings (shelves along x or y, long sides across or along them) the first that fits is
+    taken; None where none fits.
+    """
+    fp = np.array([[2 * o["half"][0], 2 * o["half"][1]] for o in objects])
+    for rows_along in (0, 1):
+        for across in (True, False):
+            out = _shelves(fp, inner, rows_along, across)
+            if out is not None:
+                return rows_along, *out
+    return None
+
+
+def _neat_scale(objects: list[dict], inner: np.ndarray) -> float:
+    """The largest uniform scale <= 1 at which `objects` pack neatly (bisection, to 0.1 %)."""
+    def fits(k):
+        return neat_packing([{**o, "half": o["half"] * k} for o in objects], inner) is not None
+    if fits(1.0):
+        return 1.0
+    lo, hi = 0.0, 1.0
+    while hi - lo > 1e-3:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    if lo <= 0.0:
+        raise ValueError(f"{len(objects)} objects do not lie neatly in a {inner} m interior at any scale")
+    return lo
+
+
 def initial_object_poses(scenario: Scenario, objects: list[dict], layout: int) -> np.ndarray:
     """Object poses (n, 7) = (x, y, z, qw, qx, qy, qz) in the bin frame before settling.
 
-    neat: a grid of cells filling the interior, one object per cell, aligned with the bin, resting on the floor
-    (objects are shrunk to fit their cell). cluttered: random xy, random yaw and tilt, stacked in height so that
-    no two start overlapping, then dropped.
+    neat (the paper: "organized with minimal rotations and negligible overlap"): the objects of the cluttered
+    arrangement, their sizes kept, aligned with the bin and flat on the floor in shelves (`neat_packing`); only
+    where they cannot all lie so are they shrunk, by the least uniform factor (`objects_fixed`). A layout draws
+    the order of the shelves and of the objects within each, and where the spare room goes. cluttered: random xy,
+    random yaw and tilt, stacked in height so that no two start overlapping, then dropped.
     """
     rng = np.random.default_rng([scenario.seed, layout, 29])
     lo, hi = bins.bin_interior(scenario.bin_size)
     n = len(objects)
     poses = np.zeros((n, 7))
     if scenario.arrangement == "neat":
-        inner = hi - lo
-        cols = max(1, int(round(math.sqrt(n * inner[0] / inner[1]))))
-        rows = int(math.ceil(n / cols))
-        cell = np.array([inner[0] / cols, inner[1] / rows])
-        order = rng.permutation(n)
-        for k, i in enumerate(order):
-            o = objects[i]
-            fit = min(1.0, *(0.9 * cell / (2 * o["half"][:2])))
-            if fit < 1.0:  # shrink the object to its cell (sizes are model fields: same for all layouts)
-                o["half"] = o["half"] * fit
-                o["mj_size"] = o["mj_size"] * fit
-                o["mass"] *= fit**3
-            r, c = divmod(k, cols)
-            x = lo[0] + (c + 0.5) * cell[0]
-            y = lo[1] + (r + 0.5) * cell[1]
-            q = _capsule_x_quat() if o["shape"] == "capsule" else np.array([1.0, 0, 0, 0])
-            poses[i] = [x, y, lo[2] + o["half"][2] + 0.001, *q]
+        inner = (hi - lo)[:2]
+        packed = neat_packing(objects, inner)
+        if packed is None:
+            raise ValueError(f"neat: the objects do not fit the {scenario.bin} bin at their sizes; build them with "
+                             "objects_fixed, which shrinks them to fit")
+        ax, shelves, ext = packed  # shelves run along bin axis ax and stack along the other
+        shelves = [shelves[k] for k in rng.permutation(len(shelves))]
+        depths = np.array([ext[sh, 1 - ax].max() for sh in shelves])
+        spare = inner[1 - ax] - depths.sum() - NEAT_GAP * (len(shelves) + 1)
+        gaps = NEAT_GAP + spare * rng.dirichlet(np.ones(len(shelves) + 1))
+        pos = lo[1 - ax] + np.cumsum(gaps[:-1]) + np.concatenate([[0.0], np.cumsum(depths)[:-1]])
+        for sh, start, depth in zip(shelves, pos, depths):
+            sh = [sh[k] for k in rng.permutation(len(sh))]
+            spare = inner[ax] - ext[sh, ax].sum() - NEAT_GAP * (len(sh) + 1)
+            gaps = NEAT_GAP + spare * rng.dirichlet(np.ones(len(sh) + 1))
+            along = lo[ax] + np.cumsum(gaps[:-1]) + np.concatenate([[0.0], np.cumsum(ext[sh, ax])[:-1]])
+            for i, a in zip(sh, along):
+                o = objects[i]
+                c = np.zeros(2)
+                c[ax] = a + ext[i, ax] / 2
+                c[1 - ax] = start + rng.uniform(0.0, depth - ext[i, 1 - ax]) + ext[i, 1 - ax] / 2
+                turned = ext[i, 0] < ext[i, 1] - 1e-12  # long side along the bin's y: a quarter turn
+                q = _quat_z(math.pi / 2) if turned else np.array([1.0, 0, 0, 0])
+                if o["shape"] == "capsule":
+                    q = _quat_mul_np(q, _capsule_x_quat())
+                poses[i] = [c[0], c[1], lo[2] + o["half"][2] + 0.001, *q]
     else:
         z = lo[2]
         for i in rng.permutation(n):
@@ -332,11 +407,27 @@ def initial_object_poses(scenario: Scenario, objects: list[dict], layout: int) -
     return poses
 
 
+def _quat_mul_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
+    return out
+
+
 def objects_fixed(scenario: Scenario) -> list[dict]:
-    """Object set with sizes final for all layouts (neat shrinks objects to their grid cells)."""
+    """Object set with sizes final for all layouts: neat keeps the cluttered sizes where the objects lie neatly
+    in the bin, else shrinks them all by the least factor that lets them (the packing does not depend on the
+    layout, so neither do the sizes, which are model fields)."""
     objects = draw_objects(scenario)
     if scenario.arrangement == "neat":
-        initial_object_poses(scenario, objects, 0)  # shrinks in place; cells are the same for every layout
+        lo, hi = bins.bin_interior(scenario.bin_size)
+        k = _neat_scale(objects, (hi - lo)[:2])
+        if k < 1.0:
+            for o in objects:
+                o["half"] = o["half"] * k
+                o["mj_size"] = o["mj_size"] * k
+                o["mass"] *= k**3
     return objects
 
 

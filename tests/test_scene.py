@@ -120,18 +120,57 @@ def test_eleven_objects_fit_every_bin(bin_name):
     assert scene.max_penetration(sc.model, d) <= 0.002
 
 
-def test_neat_objects_do_not_overlap_and_are_seeded():
-    s = scene.Scenario(n_objects=11, arrangement="neat", seed=5)
+def _footprint_half(o, q):
+    """Half extents (2,) in the bin's x, y of an object lying flat with yaw 0 or 90 deg (quaternion q)."""
+    import mujoco
+
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, q)
+    x_axis = R.reshape(3, 3)[:, 0] if o["shape"] != "capsule" else R.reshape(3, 3)[:, 2]  # the long axis
+    along_x = abs(x_axis[0]) > 0.99
+    assert along_x or abs(x_axis[1]) > 0.99  # aligned with the bin
+    return o["half"][:2] if along_x else o["half"][1::-1]
+
+
+@pytest.mark.parametrize("bin_name,n", [("middle", 11), ("small", 5), ("small", 11), ("large", 5)])
+def test_neat_objects_do_not_overlap_and_are_seeded(bin_name, n):
+    """Neat (the paper: "minimal rotations and negligible overlap"): every footprint aligned with the bin, inside
+    it and NEAT_GAP from the walls and from every other footprint, for every layout; the sizes are the cluttered
+    ones unless the objects cannot all lie so, and then shrunk by one factor as little as needed."""
+    s = scene.Scenario(bin=bin_name, n_objects=n, arrangement="neat", seed=5)
     objs = scene.objects_fixed(s)
-    poses = scene.initial_object_poses(s, objs, 0)
-    for i in range(11):
-        for j in range(i + 1, 11):
-            gap = np.abs(poses[i, :2] - poses[j, :2]) - objs[i]["half"][:2] - objs[j]["half"][:2]
-            assert np.max(gap) > 0  # separated along x or y
-    again = scene.objects_fixed(scene.Scenario(n_objects=11, arrangement="neat", seed=5))
+    drawn = scene.draw_objects(s)
+    ratio = {float(a["half"][0] / b["half"][0]) for a, b in zip(objs, drawn)}
+    (k,) = {round(r, 6) for r in ratio}  # one factor for all
+    lo, hi = bins.bin_interior(s.bin_size)
+    for layout in range(3):
+        poses = scene.initial_object_poses(s, objs, layout)
+        half = np.array([_footprint_half(o, p[3:]) for o, p in zip(objs, poses)])
+        assert np.all(poses[:, :2] - half >= lo[:2] + scene.NEAT_GAP - 1e-9)
+        assert np.all(poses[:, :2] + half <= hi[:2] - scene.NEAT_GAP + 1e-9)
+        np.testing.assert_allclose(poses[:, 2], lo[2] + np.array([o["half"][2] for o in objs]) + 0.001)
+        for i in range(n):
+            for j in range(i + 1, n):
+                gap = np.abs(poses[i, :2] - poses[j, :2]) - half[i] - half[j]
+                assert np.max(gap) >= scene.NEAT_GAP - 1e-9  # separated along x or y
+    grown = [{**o, "half": o["half"] * 1.01} for o in objs]
+    assert scene.neat_packing(grown, (hi - lo)[:2]) is None or k == 1.0  # shrunk no more than needed
+    assert (k == 1.0) == (scene.neat_packing(drawn, (hi - lo)[:2]) is not None)
+    again = scene.objects_fixed(scene.Scenario(bin=bin_name, n_objects=n, arrangement="neat", seed=5))
     assert all(np.allclose(a["half"], b["half"]) for a, b in zip(objs, again))
-    other = scene.objects_fixed(scene.Scenario(n_objects=11, arrangement="neat", seed=6))
+    other = scene.objects_fixed(scene.Scenario(bin=bin_name, n_objects=n, arrangement="neat", seed=6))
     assert not all(np.allclose(a["half"], b["half"]) for a, b in zip(objs, other))
+
+
+def test_neat_keeps_the_sizes_where_they_fit():
+    """Five objects lie neatly in every bin at their cluttered sizes (the old grid shrank them by a third in the
+    small bin); eleven need shrinking only in the small and middle bins."""
+    for bin_name in ("small", "middle", "large"):
+        s = scene.Scenario(bin=bin_name, n_objects=5, arrangement="neat")
+        assert all(np.allclose(a["half"], b["half"]) for a, b in zip(scene.objects_fixed(s), scene.draw_objects(s)))
+    with pytest.raises(ValueError, match="do not fit"):
+        s = scene.Scenario(bin="small", n_objects=11, arrangement="neat")
+        scene.initial_object_poses(s, scene.draw_objects(s), 0)
 
 
 def test_environment_camera_sees_the_marker_at_its_pose():
