@@ -162,6 +162,20 @@ def test_neat_objects_do_not_overlap_and_are_seeded(bin_name, n):
     assert not all(np.allclose(a["half"], b["half"]) for a, b in zip(objs, other))
 
 
+def test_neat_packing_closed_form():
+    """Two 10 x 4 cm footprints with 1 cm gaps: side by side they need 12 x 11 cm (one shelf each, 1 + 4 + 1 + 4 + 1
+    deep), so they fit 12 x 11 cm and not 12 x 10.5 cm, where no shelf takes a 10 cm side; 11 x 12 cm takes them
+    side by side in one shelf."""
+    objs = [{"half": np.array([0.05, 0.02, 0.02])} for _ in range(2)]
+    ax, shelves, ext = scene.neat_packing(objs, np.array([0.12, 0.11]))
+    assert (ax, sorted(map(len, shelves))) == (0, [1, 1])
+    np.testing.assert_allclose(ext, [[0.10, 0.04], [0.10, 0.04]])
+    assert scene.neat_packing(objs, np.array([0.12, 0.105])) is None
+    ax, shelves, ext = scene.neat_packing(objs, np.array([0.11, 0.12]))  # the same bin turned: both in one shelf,
+    assert [len(sh) for sh in shelves] == [2]                             # their long sides along y
+    np.testing.assert_allclose(ext, [[0.04, 0.10], [0.04, 0.10]])
+
+
 def test_neat_keeps_the_sizes_where_they_fit():
     """Five objects lie neatly in every bin at their cluttered sizes (the old grid shrank them by a third in the
     small bin); eleven need shrinking only in the small and middle bins."""
