@@ -25,7 +25,8 @@
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
 # MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf"; MAX_TRIALS=N runs
 # at most N pending trials (whole batches: size it so they end inside the call); TABLE2_STEM names table2's database;
-# OBJECTS=11 runs only that column of table2; TABLE3_STEM and BINS=large (only that bin) do the same for table3;
+# OBJECTS=11 runs only that column of table2; TABLE3_STEM and BINS=large (only that bin) do the same for table3,
+# and ARRANGEMENTS=neat (only that half);
 # SHARDS=N splits a sweep's scene groups over N processes on the GPU. PREALLOCATE=false for a sweep run beside
 # another process (one process alone preallocates XLA's memory pool, which would starve the other).
 # Budgeting a call (H100, 2026-12-13): a sweep writes nothing until its first batch ends, and below ~1,000 episodes
@@ -111,7 +112,8 @@ for stage in "$@"; do
     table2)
       sweep "${TABLE2_CONFIG:-table2}" "${TABLE2_STEM:-table2_gpu}" --methods dbpf ${OBJECTS:+--objects $OBJECTS} ${SWEEP_ARGS:-} ;;
     table3)
-      sweep table3 "${TABLE3_STEM:-table3_gpu}" ${BINS:+--bins $BINS} ${SWEEP_ARGS:-} ;;
+      sweep table3 "${TABLE3_STEM:-table3_gpu}" ${BINS:+--bins $BINS} ${ARRANGEMENTS:+--arrangements $ARRANGEMENTS} \
+        ${SWEEP_ARGS:-} ;;
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;

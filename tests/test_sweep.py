@@ -60,6 +60,8 @@ def test_sweep_cli_names_a_bad_filter():
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--objects", "7"])
     with pytest.raises(SystemExit, match=r"--bins: allowed a comma-separated subset of \['large', 'middle', 'small'\]"):
         dbpf(["sweep", "table3", "--db", "unused.sqlite", "--bins", "huge"])
+    with pytest.raises(SystemExit, match=r"--arrangements: allowed a comma-separated subset of \['cluttered', 'n"):
+        dbpf(["sweep", "table3", "--db", "unused.sqlite", "--arrangements", "tidy"])
     with pytest.raises(SystemExit, match="--max-trials"):
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--max-trials", "0"])
     with pytest.raises(SystemExit, match="--shard: allowed I/N"):
@@ -74,6 +76,9 @@ def test_bins_and_objects_filters_keep_only_those_cells():
     large = _only(t3, "bin", "large", str, flag="--bins")
     assert len(large.cells) == 8 and {c.bin for c in large.cells} == {"large"}
     assert [c for c in t3.cells if c.bin == "large"] == list(large.cells)  # same cells, same order (same seeds)
+    neat_small = _only(_only(t3, "bin", "small", str), "arrangement", "neat", str)
+    assert [c for c in t3.cells if (c.bin, c.arrangement) == ("small", "neat")] == list(neat_small.cells)
+    assert len(neat_small.cells) == 4
     t2 = load_config(builtin_configs()["table2"])
     assert {c.objects for c in _only(t2, "objects", "1,11", int).cells} == {1, 11}
 

@@ -18,6 +18,9 @@ def add_arguments(p):
     p.add_argument("--bins", default=None,
                    help="comma-separated bin names: run only the config's cells with these (same seeds as the whole "
                         "grid; e.g. one bin of Table III)")
+    p.add_argument("--arrangements", default=None,
+                   help="comma-separated arrangements (neat, cluttered): run only the config's cells with these (same "
+                        "seeds as the whole grid; e.g. Table III's neat half)")
     p.add_argument("--batch", type=int, default=None, help="episodes a batch (default: fit the device memory)")
     p.add_argument("--quality", choices=("full", "fast"), default="full",
                    help="controller preset: the paper's settings, or a small one (low resolution, small K) for tests")
@@ -76,6 +79,7 @@ def main(args) -> int:
         cfg = dataclasses.replace(cfg, methods=tuple(m for m in cfg.methods if m in want))
     cfg = _only(cfg, "objects", args.objects, int)
     cfg = _only(cfg, "bin", args.bins, str, flag="--bins")
+    cfg = _only(cfg, "arrangement", args.arrangements, str, flag="--arrangements")
     shard = None
     if args.shard is not None:
         try:
