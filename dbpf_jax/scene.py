@@ -369,15 +369,9 @@ def initial_object_poses(scenario: Scenario, objects: list[dict], layout: int) -
         ax, shelves, ext = packed  # shelves run along bin axis ax and stack along the other
         shelves = [shelves[k] for k in rng.permutation(len(shelves))]
         depths = np.array([ext[sh, 1 - ax].max() for sh in shelves])
-        spare = inner[1 - ax] - depths.sum() - NEAT_GAP * (len(shelves) + 1)
-        gaps = NEAT_GAP + spare * rng.dirichlet(np.ones(len(shelves) + 1))
-        pos = lo[1 - ax] + np.cumsum(gaps[:-1]) + np.concatenate([[0.0], np.cumsum(depths)[:-1]])
-        for sh, start, depth in zip(shelves, pos, depths):
+        for sh, start, depth in zip(shelves, _spread(rng, lo[1 - ax], inner[1 - ax], depths), depths):
             sh = [sh[k] for k in rng.permutation(len(sh))]
-            spare = inner[ax] - ext[sh, ax].sum() - NEAT_GAP * (len(sh) + 1)
-            gaps = NEAT_GAP + spare * rng.dirichlet(np.ones(len(sh) + 1))
-            along = lo[ax] + np.cumsum(gaps[:-1]) + np.concatenate([[0.0], np.cumsum(ext[sh, ax])[:-1]])
-            for i, a in zip(sh, along):
+            for i, a in zip(sh, _spread(rng, lo[ax], inner[ax], ext[sh, ax])):
                 o = objects[i]
                 c = np.zeros(2)
                 c[ax] = a + ext[i, ax] / 2
@@ -405,6 +399,14 @@ def initial_object_poses(scenario: Scenario, objects: list[dict], layout: int) -
             poses[i] = [xy[0], xy[1], z + rad + 0.002, *q]
             z += 2 * rad + 0.004
     return poses
+
+
+def _spread(rng, lo: float, room: float, sizes: np.ndarray) -> np.ndarray:
+    """Starts of consecutive intervals of `sizes` in [lo, lo + room], NEAT_GAP apart and from the ends, the spare
+    room shared out at random (Dirichlet) among the len(sizes) + 1 gaps."""
+    spare = room - sizes.sum() - NEAT_GAP * (len(sizes) + 1)
+    gaps = NEAT_GAP + spare * rng.dirichlet(np.ones(len(sizes) + 1))
+    return lo + np.cumsum(gaps[:-1]) + np.concatenate([[0.0], np.cumsum(sizes)[:-1]])
 
 
 def _quat_mul_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
