@@ -8,6 +8,11 @@ A variant is `base` (the defaults) or comma-separated `path=value` overrides of 
 trial's outcome, each variant's success rate with its Wilson 95 % interval, and the discordant pairs against the
 first variant with an exact two-sided McNemar p-value. On MJX, setup_s (scene build and the chunk program's
 compile) is reported apart from run_s; on the CPU the controller compiles on its first tick, inside run_s.
+
+`--against DB` pairs every variant with the same trials (same sweep, cell, method, trial and seed) of a sweep's
+results database, e.g. a GPU run of an older commit, into `vs_db`; with `--merge` it pairs files already run:
+
+    python benchmarks/agent_ab.py --merge new.json --against benchmarks/results/gpu/old.sqlite --out paired.json
 """
 import argparse
 import ast
@@ -55,7 +60,50 @@ def versus(ref: list[bool], ok: list[bool]) -> dict:
     return dict(first_only=b, this_only=c, mcnemar_p=mcnemar_p(b, c))
 
 
-def merge(paths: list[str], out: str) -> Path:
+def db_outcomes(db: str, cfg, cell, method: str, first: int, trials: int) -> dict:
+    """The outcomes of trials first .. first + trials - 1 of `cell` and `method` in the sweep database `db` (sweep
+    cfg.name), with the back end and device that ran them. Every trial must be there with the seed this config
+    gives it (else they are not the same trials): SystemExit naming --against."""
+    from dbpf_jax.results import ResultStore
+
+    if not Path(db).is_file():
+        raise SystemExit(f"--against: allowed an existing sweep results database; got {db!r}")
+    with ResultStore(db) as store:
+        rows = {r["trial"]: r for r in store.rows(cfg.name) if r["cell"] == cell.key and r["method"] == method}
+    want = range(first, first + trials)
+    missing = [t for t in want if t not in rows]
+    if missing:
+        raise SystemExit(f"--against: {db} lacks trials {missing[:5]}{'...' if len(missing) > 5 else ''} of sweep "
+                         f"{cfg.name!r}, cell {cell.label()}, method {method!r}; allowed a database holding all "
+                         f"of trials {first}..{first + trials - 1}")
+    bad = [t for t in want if rows[t]["seed"] != cfg.trial_seed(cell, method, t)]
+    if bad:
+        raise SystemExit(f"--against: trials {bad[:5]} of {db} ran other seeds than this config gives them; "
+                         "allowed only a database of the same sweep config")
+    return dict(db=str(db), sweep=cfg.name, outcomes=[bool(rows[t]["success"]) for t in want],
+                backend=sorted({rows[t]["backend"] for t in want}), device=sorted({rows[t]["device"] for t in want}))
+
+
+def pair_with_db(out: dict, ref: dict) -> dict:
+    """`out` (an A/B file's dict) with ref (db_outcomes) under "against" and each variant's `vs_db`: discordant
+    pairs against the database's outcomes of the same trials (first_only: picked only in the database)."""
+    out["against"] = ref
+    for v in out["variants"]:
+        v["vs_db"] = versus(ref["outcomes"], v["outcomes"])
+    return out
+
+
+def _cell_by_label(config: str, label: str):
+    from dbpf_jax import experiments
+
+    cfg = experiments.load_config(experiments.builtin_configs().get(config, config))
+    for c in cfg.cells:
+        if c.label() == label:
+            return cfg, c
+    raise SystemExit(f"--against: the A/B file's cell {label!r} is no cell of config {config!r}")
+
+
+def merge(paths: list[str], out: str, against: str | None = None) -> Path:
     """One A/B file from the variants of several runs of the same cell, method and trials (each variant run in its
     own process, e.g. side by side on one GPU), vs_first recomputed against the first file's first variant."""
     runs = [json.loads(Path(f).read_text()) for f in paths]
@@ -69,6 +117,10 @@ def merge(paths: list[str], out: str) -> Path:
     ref = merged["variants"][0]["outcomes"]
     for v in merged["variants"][1:]:
         v["vs_first"] = versus(ref, v["outcomes"])
+    if against:
+        cfg, cell = _cell_by_label(merged["config"], merged["cell"])
+        merged = pair_with_db(merged, db_outcomes(against, cfg, cell, merged["method"], merged["first"],
+                                                  merged["trials"]))
     dest = Path(out)
     dest.write_text(json.dumps(merged, indent=1))
     return dest
@@ -89,9 +141,15 @@ def main():
     ap.add_argument("--out", default="benchmarks/results", help="folder for the JSON (with --merge: the file)")
     ap.add_argument("--merge", nargs="+", metavar="JSON",
                     help="run nothing: join these A/B files of the same cell and trials into --out")
+    ap.add_argument("--against", metavar="DB",
+                    help="pair every variant with the same trials of this sweep results database (vs_db)")
     a = ap.parse_args()
     if a.merge:
-        print("wrote", merge(a.merge, a.out))
+        dest = merge(a.merge, a.out, a.against)
+        print("wrote", dest)
+        if a.against:
+            for v in json.loads(dest.read_text())["variants"]:
+                print(v["variant"], "vs", a.against, v["vs_db"])
         return
     if not a.variant:
         raise SystemExit("--variant: allowed 'base' or 'path=value,...', at least one (or --merge)")
@@ -107,6 +165,7 @@ def main():
     if a.first < 0 or a.trials < 1:
         raise SystemExit(f"--first, --trials: allowed first >= 0 and trials >= 1; got {a.first}, {a.trials}")
     seeds = [cfg.trial_seed(cell, a.method, i) for i in range(a.first, a.first + a.trials)]
+    ref = db_outcomes(a.against, cfg, cell, a.method, a.first, a.trials) if a.against else None  # before the runs
     base = dataclasses.replace(loop.LoopConfig.quality(a.quality), mjx_impl=a.mjx_impl)
     variants = [(v, dataclasses.replace(base, agent=apply_overrides(base.agent, v))) for v in a.variant]
     backend = a.backend if a.backend == "cpu" else f"mjx-{a.mjx_impl}"
@@ -142,6 +201,8 @@ def main():
         if out["variants"]:
             row["vs_first"] = versus(out["variants"][0]["outcomes"], ok)
         out["variants"].append(row)
+        if ref:
+            out = pair_with_db(out, ref)
         per_trial = ("outcomes", "collided", "total_times", "n_surpass", "n_retry")
         print(json.dumps({k: v for k, v in row.items() if k not in per_trial}), flush=True)
         path.write_text(json.dumps(out, indent=1))  # after each variant: a call cut by its time limit keeps them

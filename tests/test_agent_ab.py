@@ -37,3 +37,42 @@ def test_merge_refuses_runs_of_another_cell(tmp_path):
     (tmp_path / "b.json").write_text(json.dumps(other))
     with pytest.raises(SystemExit, match="cell, first"):
         agent_ab.merge([a, str(tmp_path / "b.json")], str(tmp_path / "m.json"))
+
+
+def _db_of(path, cfg, cell, outcomes, seed_shift=0):
+    """A sweep database holding trials 0.. of `cell` (method dbpf) with these outcomes."""
+    from dbpf_jax.results import ResultStore
+
+    rows = [dict(sweep=cfg.name, cell=cell.key, method="dbpf", trial=t, seed=cfg.trial_seed(cell, "dbpf", t) + seed_shift,
+                 bin=cell.bin, objects=cell.objects, arrangement=cell.arrangement, motion=cell.motion,
+                 speed=json.dumps(cell.speed), success=int(ok), total_time=5.0 if ok else None, collision=0,
+                 failure="" if ok else "no_contact", picked_object=0 if ok else None, unstable=0,
+                 backend="mjx-warp", device="gpu:NVIDIA H200") for t, ok in enumerate(outcomes)]
+    with ResultStore(path) as s:
+        s.add(rows)
+    return str(path)
+
+
+def test_against_pairs_a_file_with_the_same_trials_of_a_sweep_database(tmp_path):
+    cfg, cell = agent_ab._track.sweep_cell("table1", 0)
+    head = HEAD | dict(cell=cell.label())
+    (tmp_path / "a.json").write_text(json.dumps(head | dict(variants=[
+        dict(variant="base", outcomes=[True, True, True, True, False, True])])))
+    db = _db_of(tmp_path / "old.sqlite", cfg, cell, [False, True, False, False, False, True, True, True])
+    out = json.loads(agent_ab.merge([str(tmp_path / "a.json")], str(tmp_path / "m.json"), db).read_text())
+    # hand count, trials 0-5 only: the file gains trials 0, 2, 3 and loses none
+    assert out["variants"][0]["vs_db"] == dict(first_only=0, this_only=3, mcnemar_p=pytest.approx(2 * 0.5**3))
+    assert out["against"]["outcomes"] == [False, True, False, False, False, True]
+    assert out["against"]["device"] == ["gpu:NVIDIA H200"]
+
+
+def test_against_refuses_missing_trials_and_other_seeds(tmp_path):
+    cfg, cell = agent_ab._track.sweep_cell("table1", 0)
+    short = _db_of(tmp_path / "short.sqlite", cfg, cell, [True] * 4)
+    with pytest.raises(SystemExit, match=r"--against: .* lacks trials \[4, 5\]"):
+        agent_ab.db_outcomes(short, cfg, cell, "dbpf", 0, 6)
+    other = _db_of(tmp_path / "other.sqlite", cfg, cell, [True] * 6, seed_shift=1)
+    with pytest.raises(SystemExit, match="other seeds"):
+        agent_ab.db_outcomes(other, cfg, cell, "dbpf", 0, 6)
+    with pytest.raises(SystemExit, match="allowed an existing"):
+        agent_ab.db_outcomes(str(tmp_path / "none.sqlite"), cfg, cell, "dbpf", 0, 6)
