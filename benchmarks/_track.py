@@ -10,11 +10,16 @@ def add_args(ap):
     ap.add_argument("--trials", default="0,1,2,3", help="comma-separated trial indices of the cell")
 
 
-def sweep_cell(config: str, index: int):
-    """(sweep config, its cell `index`) for a built-in config name or a TOML path; a bad index exits naming --cell."""
+def sweep_config(config: str):
+    """The sweep config of a built-in config name or a TOML path."""
     from dbpf_jax import experiments
 
-    cfg = experiments.load_config(experiments.builtin_configs().get(config, config))
+    return experiments.load_config(experiments.builtin_configs().get(config, config))
+
+
+def sweep_cell(config: str, index: int):
+    """(sweep config, its cell `index`) for a built-in config name or a TOML path; a bad index exits naming --cell."""
+    cfg = sweep_config(config)
     if not 0 <= index < len(cfg.cells):
         raise SystemExit(f"--cell: allowed 0..{len(cfg.cells) - 1}; got {index}")
     return cfg, cfg.cells[index]

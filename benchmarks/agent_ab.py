@@ -94,9 +94,7 @@ def pair_with_db(out: dict, ref: dict) -> dict:
 
 
 def _cell_by_label(config: str, label: str):
-    from dbpf_jax import experiments
-
-    cfg = experiments.load_config(experiments.builtin_configs().get(config, config))
+    cfg = _track.sweep_config(config)
     for c in cfg.cells:
         if c.label() == label:
             return cfg, c
