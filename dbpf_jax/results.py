@@ -6,9 +6,12 @@ done and loses nothing (each batch is committed in one transaction).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 import sqlite3
+import subprocess
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -51,7 +54,8 @@ CREATE TABLE IF NOT EXISTS runs (
     batch INTEGER,
     peak_memory_mb REAL,
     note TEXT,
-    settings TEXT
+    settings TEXT,
+    code TEXT
 );
 """
 
@@ -61,7 +65,44 @@ FIELDS = ("sweep", "cell", "method", "trial", "seed", "bin", "objects", "arrange
 # columns added after the first databases were written: a database without them gains them (NULL) when opened
 ADDED_COLUMNS = {"n_track": "INTEGER", "n_surpass": "INTEGER", "n_retry": "INTEGER", "min_env_dist": "REAL"}
 RUN_FIELDS = ("sweep", "started_at", "finished_at", "wall_s", "trials_run", "backend", "device", "batch",
-              "peak_memory_mb", "note", "settings")  # settings: added later, like ADDED_COLUMNS (_run_columns)
+              "peak_memory_mb", "note", "settings", "code")  # settings, code: added later (_run_columns)
+CODE_ROOTS = ("dbpf_jax", "scenes")  # what a trial's outcome depends on (benchmarks/ and tests/ do not)
+
+
+def source_digest(root: str | Path, parts: tuple[str, ...] = CODE_ROOTS) -> str:
+    """SHA-256 (first 12 hex digits) of the files under `root`/`parts` (their paths relative to `root` and their
+    bytes, in sorted order; __pycache__ left out): the same on a device machine's copy of the working
+    tree, which has no .git, as in the checkout it came from."""
+    root = Path(root)
+    h = hashlib.sha256()
+    files = sorted(f for part in parts for f in (root / part).rglob("*")
+                   if f.is_file() and "__pycache__" not in f.parts)
+    for f in files:
+        rel = f.relative_to(root).as_posix().encode()
+        h.update(len(rel).to_bytes(4, "little") + rel)
+        data = f.read_bytes()
+        h.update(len(data).to_bytes(8, "little") + data)
+    return h.hexdigest()[:12]
+
+
+def code_version(root: str | Path | None = None) -> str:
+    """Which code a run ran: 'src <digest>' (source_digest) and, in a git checkout, 'git <short commit>' with
+    '+dirty' when dbpf_jax/ or scenes/ differ from it; DBPF_CODE_VERSION (if set) is added as given, for a
+    device call to name the commit its copy came from."""
+    root = Path(root) if root is not None else Path(__file__).resolve().parent.parent
+    out = [f"src {source_digest(root)}"]
+    try:
+        git = ["git", "-C", str(root)]
+        head = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10)
+        if head.returncode == 0:
+            dirty = subprocess.run(git + ["status", "--porcelain", "--", *CODE_ROOTS], capture_output=True,
+                                   text=True, timeout=10).stdout.strip()
+            out.append(f"git {head.stdout.strip()}" + ("+dirty" if dirty else ""))
+    except (OSError, subprocess.TimeoutExpired):  # no git on this machine
+        pass
+    if os.environ.get("DBPF_CODE_VERSION"):
+        out.append(f"given {os.environ['DBPF_CODE_VERSION']}")
+    return ", ".join(out)
 
 
 def settings_diff(before: dict, after: dict, prefix: str = "") -> list[str]:
@@ -129,21 +170,24 @@ class ResultStore:
                                 (len(rows), now, run_id))
 
     def _run_columns(self) -> None:
-        if "settings" not in self._columns("runs"):
-            self.db.execute("ALTER TABLE runs ADD COLUMN settings TEXT")  # a database from before it
+        have = self._columns("runs")
+        for name in ("settings", "code"):
+            if name not in have:
+                self.db.execute(f"ALTER TABLE runs ADD COLUMN {name} TEXT")  # a database from before it
 
     def start_run(self, sweep: str, backend: str, device: str, batch: int, note: str = "",
-                  settings: dict | None = None) -> int:
+                  settings: dict | None = None, code: str | None = None) -> int:
         """The row of a run that starts now, with its settings (JSON), before any trial: a run killed before its
         end (TERM, a device call's time limit) keeps them, with the trials counted by `add(..., run_id)`, so a
-        resumed sweep can still check its settings (`last_settings`). Returns the row's id for `finish_run`."""
+        resumed sweep can still check its settings (`last_settings`). `code`: which code ran (`code_version`).
+        Returns the row's id for `finish_run`."""
         with self.db:
             self._run_columns()
             cur = self.db.execute(
-                "INSERT INTO runs (sweep, started_at, trials_run, backend, device, batch, note, settings) "
-                "VALUES (?, ?, 0, ?, ?, ?, ?, ?)",
+                "INSERT INTO runs (sweep, started_at, trials_run, backend, device, batch, note, settings, code) "
+                "VALUES (?, ?, 0, ?, ?, ?, ?, ?, ?)",
                 (sweep, time.time(), backend, device, batch, note,
-                 None if settings is None else json.dumps(settings, sort_keys=True)))
+                 None if settings is None else json.dumps(settings, sort_keys=True), code))
         return cur.lastrowid
 
     def finish_run(self, run_id: int, batch: int, peak_memory_mb: float | None) -> None:
@@ -155,14 +199,16 @@ class ResultStore:
                             "WHERE rowid = ?", (end, end, batch, peak_memory_mb, run_id))
 
     def log_run(self, sweep: str, started_at: float, trials_run: int, backend: str, device: str, batch: int,
-                peak_memory_mb: float | None, note: str = "", settings: dict | None = None) -> None:
+                peak_memory_mb: float | None, note: str = "", settings: dict | None = None,
+                code: str | None = None) -> None:
         """One whole row of `runs` at once (a run that did not go through `start_run`)."""
         end = time.time()
         with self.db:
             self._run_columns()
             self.db.execute(f"INSERT INTO runs ({', '.join(RUN_FIELDS)}) VALUES ({', '.join('?' * len(RUN_FIELDS))})",
                             (sweep, started_at, end, end - started_at, trials_run, backend, device, batch,
-                             peak_memory_mb, note, None if settings is None else json.dumps(settings, sort_keys=True)))
+                             peak_memory_mb, note, None if settings is None else json.dumps(settings, sort_keys=True),
+                             code))
 
     def last_settings(self, sweep: str) -> dict | None:
         """The settings of the latest run of `sweep` that added trials and recorded them (None: no such run, e.g.

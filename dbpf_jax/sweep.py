@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from dbpf_jax.experiments import Cell, SweepConfig
-from dbpf_jax.results import ResultStore, settings_diff
+from dbpf_jax.results import ResultStore, code_version, settings_diff
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,7 +114,8 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
         for c, m, t in todo:
             groups.setdefault(group(c, m), []).append((c, m, t))
         ran = 0
-        run_id = store.start_run(cfg.name, backend, device, batch, note=f"pid {os.getpid()}", settings=settings)
+        run_id = store.start_run(cfg.name, backend, device, batch, note=f"pid {os.getpid()}", settings=settings,
+                                 code=code_version())
         try:
             for items in groups.values():
                 for i in range(0, len(items), batch):

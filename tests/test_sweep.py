@@ -3,7 +3,7 @@
 import pytest
 
 from dbpf_jax.experiments import parse_config
-from dbpf_jax.results import ResultStore
+from dbpf_jax.results import ResultStore, code_version, source_digest
 from dbpf_jax.sweep import TrialResult, run_sweep
 
 
@@ -134,7 +134,7 @@ def test_a_resumed_sweep_with_other_settings_is_refused(tmp_path):
         assert s.last_settings("another sweep") is None
 
 
-def test_a_database_from_before_the_settings_column_resumes_and_gains_it(tmp_path):
+def test_a_database_from_before_the_settings_and_code_columns_resumes_and_gains_them(tmp_path):
     import sqlite3
 
     from dbpf_jax.results import SCHEMA
@@ -142,17 +142,19 @@ def test_a_database_from_before_the_settings_column_resumes_and_gains_it(tmp_pat
     cfg = parse_config({"scenario": {"objects": [1]}, "method": {"name": ["dbpf"]}, "run": {"trials": 3}})
     db = tmp_path / "old.sqlite"
     con = sqlite3.connect(db)
-    con.executescript(SCHEMA.replace("    note TEXT,\n    settings TEXT\n", "    note TEXT\n"))
+    con.executescript(SCHEMA.replace("    note TEXT,\n    settings TEXT,\n    code TEXT\n", "    note TEXT\n"))
     con.execute("INSERT INTO runs VALUES ('x', 0, 1, 1, 1, 'test', 'cpu', 1, 0, '')")
     con.commit()
     con.close()
-    assert "settings" not in {r[1] for r in sqlite3.connect(db).execute("PRAGMA table_info(runs)")}
+    assert not {"settings", "code"} & {r[1] for r in sqlite3.connect(db).execute("PRAGMA table_info(runs)")}
     with ResultStore(db) as s:
         assert s.last_settings(cfg.name) is None
     assert run_sweep(cfg, str(db), WithSettings({"k": 1}), batch=3, backend="test", device="cpu",
                      progress=False)["ran"] == 3
     with ResultStore(db) as s:
         assert s.last_settings(cfg.name) == {"k": 1} and len(s.runs()) == 2
+        old, new = s.runs()
+        assert old["code"] is None and new["code"] == code_version()
 
 
 def test_the_batch_runner_carries_its_settings():
@@ -235,6 +237,7 @@ def test_a_run_killed_mid_sweep_keeps_its_settings_and_count(tmp_path):
     dbpf(["report", str(db), "--out", str(tmp_path / "k.md")])
     report = (tmp_path / "k.md").read_text()
     assert "Run of sweep: 2 trials in 0 s on cpu (test, batch 2), stopped before its end" in report
+    assert f"stored batch); code: {code_version()}\n" in report
     cfg = parse_config({"scenario": {"objects": [1]}, "method": {"name": ["dbpf"]}, "run": {"trials": 4}})
     other = WithSettings({"agent": {"task": {"shift_needs_loss": False}}})
     with pytest.raises(ValueError, match=r"shift_needs_loss: True -> False"):
@@ -245,3 +248,43 @@ def test_a_run_killed_mid_sweep_keeps_its_settings_and_count(tmp_path):
     with ResultStore(db) as s:
         runs = s.runs()
         assert [r["trials_run"] for r in runs] == [2, 2] and runs[1]["finished_at"] is not None
+
+
+def test_source_digest_is_the_files_paths_and_bytes(tmp_path):
+    """The digest of dbpf_jax/ and scenes/ against hashlib over the same files by hand; it ignores __pycache__ and
+    changes with one byte of one file."""
+    import hashlib
+
+    (tmp_path / "dbpf_jax" / "__pycache__").mkdir(parents=True)
+    (tmp_path / "scenes").mkdir()
+    (tmp_path / "dbpf_jax" / "a.py").write_bytes(b"x = 1\n")
+    (tmp_path / "scenes" / "b.json").write_bytes(b"{}")
+    (tmp_path / "dbpf_jax" / "__pycache__" / "a.cpython-311.pyc").write_bytes(b"junk")
+    (tmp_path / "tests").mkdir()
+    (tmp_path / "tests" / "t.py").write_bytes(b"not code a trial runs")
+    h = hashlib.sha256()
+    for rel, data in ((b"dbpf_jax/a.py", b"x = 1\n"), (b"scenes/b.json", b"{}")):
+        h.update(len(rel).to_bytes(4, "little") + rel + len(data).to_bytes(8, "little") + data)
+    assert source_digest(tmp_path) == h.hexdigest()[:12]
+    (tmp_path / "dbpf_jax" / "a.py").write_bytes(b"x = 2\n")
+    assert source_digest(tmp_path) != h.hexdigest()[:12]
+
+
+def test_code_version_names_the_commit_and_a_dirty_tree(tmp_path, monkeypatch):
+    import subprocess
+
+    (tmp_path / "dbpf_jax").mkdir()
+    (tmp_path / "scenes").mkdir()
+    (tmp_path / "dbpf_jax" / "a.py").write_text("x = 1\n")
+    monkeypatch.delenv("DBPF_CODE_VERSION", raising=False)
+    assert code_version(tmp_path) == f"src {source_digest(tmp_path)}"  # no git checkout: the digest alone
+    git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run(git + ["init", "-q"], check=True)
+    subprocess.run(git + ["add", "."], check=True)
+    subprocess.run(git + ["commit", "-qm", "c"], check=True)
+    head = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    (tmp_path / "README").write_text("not code")
+    assert code_version(tmp_path) == f"src {source_digest(tmp_path)}, git {head}"
+    (tmp_path / "dbpf_jax" / "a.py").write_text("x = 2\n")
+    monkeypatch.setenv("DBPF_CODE_VERSION", "abc1234")
+    assert code_version(tmp_path) == f"src {source_digest(tmp_path)}, git {head}+dirty, given abc1234"

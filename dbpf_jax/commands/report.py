@@ -38,7 +38,7 @@ def main(args) -> int:
                              f"{r['device']} ({r['backend']}, batch {r['batch']}"
                              + (f", peak memory {r['peak_memory_mb']:.0f} MB" if r["peak_memory_mb"] else "")
                              + ")" + ("" if r["finished_at"] else ", stopped before its end (wall time to its last "
-                                      "stored batch)") + "\n")
+                                      "stored batch)") + (f"; code: {r['code']}" if r.get("code") else "") + "\n")
     text = "\n".join(parts)
     print(text)
     if args.out:
