@@ -47,6 +47,11 @@ class DBPFConfig:
             drops the candidate (select.select_pose; 1: none, the tool x axis follows p_t's as in the paper;
             4: 0, +90, -90, 180 deg). The round cup does not care; the wrist camera, 7 cm off the tool axis, does
             when the target is low by a wall.
+        approach_lateral: in Approach, the weight of the pose cost's term across the target's approach axis
+            (CostWeights.pose_lateral; None, the default: Eq. 8 as written). With Eq. 8's ||d|| alone, a cup
+            descending onto the pressed target drifts sideways: on Table III's small varying cell it touched
+            6-46 mm beside the chosen point, and every failed seal there was on the lying capsule (r 33 mm),
+            where 20-23 mm off its crest tilts the contact normal 27-36 deg, past the 25 deg seal limit.
         A quarter of the depth frame's candidates are drawn near the tracked target (perception.n_focus), so the
         choice can stay on it: with uniform draws only, the target's object often had no candidate that passed
         the filters, the choice jumped, and Alg. 1 answered Surpass (109 Surpass entries in 32 Table I episodes;
@@ -67,6 +72,7 @@ class DBPFConfig:
     grasp_backoff: tuple = (0.05, 0.10)
     grasp_depth: float = 0.015
     yaw_options: int = 1
+    approach_lateral: float | None = None
 
     def __post_init__(self):
         if self.task.n_min > self.intr.width * self.intr.height:
@@ -82,6 +88,8 @@ class DBPFConfig:
             raise ValueError(f"DBPFConfig.yaw_options must be an int in [1, 16], got {self.yaw_options!r}")
         if not all(0.0 < b <= 0.5 for b in self.grasp_backoff):
             raise ValueError(f"DBPFConfig.grasp_backoff entries must be in (0, 0.5] m, got {self.grasp_backoff}")
+        if self.approach_lateral is not None and not 0.0 <= self.approach_lateral <= 1e4:
+            raise ValueError(f"DBPFConfig.approach_lateral must be None or in [0, 1e4], got {self.approach_lateral}")
         if not 0.0 <= self.lookahead <= 2.0:
             raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
 
@@ -216,6 +224,8 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
         w = CostWeights.default(eps_env=cfg.eps_env)
         w = w.replace(pose_rot=w.pose_rot * out.w_pose, pose_pos=w.pose_pos * out.w_pose, vel=w.vel * out.w_vel,
                       phi_dynamic=w.phi_dynamic * out.w_bin)
+        if cfg.approach_lateral is not None:  # static: without it the term is not traced
+            w = w.replace(pose_lateral=jnp.where(approach, jnp.float32(cfg.approach_lateral), 0.0) * out.w_pose)
         bin_pose = jnp.where(kf.initialized, kf.x[:3], jnp.array([10.0, 0.0, 0.0]))
         # Plan from the reference (the last command) while the servos track it: re-planning from the measured
         # state, which lags the reference, feeds the lag back as extra velocity every tick (a ratchet).

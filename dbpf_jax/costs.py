@@ -21,6 +21,11 @@ class CostWeights:
     """Weights and thresholds of the rollout costs (all arrays; defaults follow STORM and the paper's fork).
 
     pose_rot, pose_pos: alpha_1, alpha_2 of Eq. 8 (STORM orientation 15, position 100).
+    pose_lateral: an extra weight on the part of the position error across the target's approach axis (its z),
+        i.e. alpha_2 of Eq. 8 made anisotropic in the target frame, where Eq. 8 already expresses the error
+        (None: Eq. 8 as written, and the term is not traced at all, so the compiled step is the one without it).
+        Far above the target, ||d|| hardly sees a lateral error (30 mm beside a point
+        100 mm below adds 4.4 mm), so a descending cup may drift sideways; this term sees it at its size.
     vel: weight of velocity matching, Eq. 11 (the authors' fork: 5).
     bounds: soft joint position/velocity/acceleration bounds, Eq. 5 (STORM 1000).
     env: environment collision, Eq. 14 (STORM 5000); phi_static, phi_dynamic: phi_1, phi_2 of Eq. 14.
@@ -32,6 +37,7 @@ class CostWeights:
 
     pose_rot: jax.Array = 15.0
     pose_pos: jax.Array = 100.0
+    pose_lateral: jax.Array | None = None
     vel: jax.Array = 5.0
     bounds: jax.Array = 1000.0
     env: jax.Array = 5000.0
@@ -50,7 +56,7 @@ class CostWeights:
         if unknown:
             raise ValueError(f"unknown CostWeights fields {sorted(unknown)}; allowed: {sorted(vals)}")
         vals.update(overrides)
-        return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
+        return cls(**{k: None if v is None else jnp.asarray(v, jnp.float32) for k, v in vals.items()})
 
 
 # ----------------------------------------------------------------------------------------- kinematics
@@ -149,8 +155,10 @@ def _col(v: jax.Array, ndim: int) -> jax.Array:
 
 
 def pose_cost(R_tool: jax.Array, p_tool: jax.Array, R_target: jax.Array, p_target: jax.Array, w_rot: jax.Array,
-              w_pos: jax.Array) -> jax.Array:
-    """Eq. 9: f_pose = pd(FK(q), s_tar), pd of Eq. 8 with alpha_1 = w_rot, alpha_2 = w_pos (Frobenius norm).
+              w_pos: jax.Array, w_lat: jax.Array | None = None) -> jax.Array:
+    """Eq. 9: f_pose = pd(FK(q), s_tar), pd of Eq. 8 with alpha_1 = w_rot, alpha_2 = w_pos (Frobenius norm),
+    plus w_lat times the norm of the position error's part across the target's z axis (CostWeights.pose_lateral;
+    None: no such term).
 
     ||R_g^T (d_a - d_b)|| = ||d_a - d_b|| since R_g is a rotation.
 
@@ -165,7 +173,11 @@ def pose_cost(R_tool: jax.Array, p_tool: jax.Array, R_target: jax.Array, p_targe
             m = sum(R_target[c, a] * R_tool[c, b] for c in range(3))  # (R_g^T R)_ab
             rot2 = rot2 + ((1.0 if a == b else 0.0) - m) ** 2
     d = p_tool - p_target
-    return w_rot * jnp.sqrt(rot2) + w_pos * jnp.sqrt(jnp.sum(d * d, axis=0))
+    f = w_rot * jnp.sqrt(rot2) + w_pos * jnp.sqrt(jnp.sum(d * d, axis=0))
+    if w_lat is None:  # the jaxpr of Eq. 8 as before the term existed
+        return f
+    along = sum(R_target[c, 2] * d[c] for c in range(3))
+    return f + w_lat * jnp.sqrt(jnp.maximum(jnp.sum(d * d, axis=0) - along * along, 0.0))
 
 
 def reference_velocity(v_bin: jax.Array, T_world_target: jax.Array, alpha_v: jax.Array) -> jax.Array:
@@ -224,7 +236,8 @@ def stage_costs(panda: Panda, static: collision.Cuboids, bin_cuboids: collision.
     arm = arm_state(panda, qT, qdT)
     shift = (w.predict * t)[:, None] * v_bin  # (H, 3) bin (and target) displacement along the horizon
     p_target = (T_world_target[:3, 3] + shift).T[:, :, None]  # (3, H, 1)
-    f_pose = pose_cost(arm.R_tool, arm.p_tool, T_world_target[:3, :3], p_target, w.pose_rot, w.pose_pos)
+    f_pose = pose_cost(arm.R_tool, arm.p_tool, T_world_target[:3, :3], p_target, w.pose_rot, w.pose_pos,
+                       w.pose_lateral)
     f_vel = velocity_cost(arm.v_tool, reference_velocity(v_bin, T_world_target, alpha_v), w.vel)
     f_bounds = (bound_cost(qT, panda.q_min, panda.q_max, w.bounds)
                 + bound_cost(qdT, -panda.qd_max, panda.qd_max, w.bounds)

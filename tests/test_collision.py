@@ -153,6 +153,12 @@ def test_cost_terms_closed_form(panda):
                                      jnp.asarray(pa.T, jnp.float32), jnp.asarray(Rb, jnp.float32),
                                      jnp.asarray(pb[:, None], jnp.float32), 15.0, 100.0))
     np.testing.assert_allclose(got, ref, rtol=1e-4)  # Eq. 8
+    # the lateral term: the error across the target's z axis, by NumPy's projection onto the target's x-y plane
+    lat = np.asarray(costs.pose_cost(jnp.asarray(np.moveaxis(Ra, 0, -1), jnp.float32),
+                                     jnp.asarray(pa.T, jnp.float32), jnp.asarray(Rb, jnp.float32),
+                                     jnp.asarray(pb[:, None], jnp.float32), 15.0, 100.0, 40.0))
+    across = np.linalg.norm(((pa - pb) @ Rb)[:, :2], axis=1)  # R_b^T (d_a - d_b), its x and y
+    np.testing.assert_allclose(lat - got, 40.0 * across, rtol=1e-4, atol=1e-4)
     # Eq. 10-11: v_ref = v_bin + alpha_v N_z, L1 norm
     v_ref = np.asarray(costs.reference_velocity(jnp.array([0.1, 0, 0]), jnp.asarray(Tb, jnp.float32), 0.05))
     np.testing.assert_allclose(v_ref, [0.1, 0, 0] + 0.05 * Rb[:, 2], atol=1e-6)
