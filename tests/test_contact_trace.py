@@ -1,0 +1,45 @@
+"""benchmarks/contact_trace.py's summary of a record: a hand-built record with a closed-form touch and approach."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import contact_trace  # noqa: E402
+
+from dbpf_jax import task  # noqa: E402
+
+
+def _record():
+    """One trial, 10 ticks of 0.1 s: Track (ticks 0-1), Approach (2-5), Pick (6-9). The target's approach axis is
+    world -z, its press pose 30 mm under a surface point at (0, 0, 0.1); the cup comes down on the line x = 20 mm,
+    y = 0 and touches object 1 (a capsule) at tick 6 with a contact normal 30 deg off the tool axis."""
+    n = 10
+    mode = np.array([task.Mode.TRACK] * 2 + [task.Mode.APPROACH] * 4 + [task.Mode.PICK] * 4, int)[:, None]
+    tgt_z = np.tile([0.0, 0.0, -1.0], (n, 1, 1))
+    tgt_pos = np.tile([0.0, 0.0, 0.1 - 0.03], (n, 1, 1))  # press pose: 30 mm past the surface along -z
+    heights = np.array([0.3, 0.3, 0.2, 0.16, 0.13, 0.11, 0.1, 0.1, 0.1, 0.1])
+    cup_pos = np.stack([np.array([[0.02, 0.0, h]]) for h in heights])
+    cup_dist = np.full((n, 1, 2), 0.2)
+    cup_dist[6:, 0, 1] = -0.0005
+    cup_cos = np.full((n, 1, 2), 1.0)
+    cup_cos[:, 0, 1] = np.cos(np.radians(30.0))
+    return dict(t=np.arange(n) * 0.1, mode=mode, cup_dist=cup_dist, cup_cos=cup_cos, cup_pos=cup_pos,
+                cup_z=tgt_z.copy(), tgt_pos=tgt_pos, tgt_z=tgt_z, trials=np.array([7]), success=np.array([False]),
+                failure=np.array(["no_seal_or_lift"]), types=np.array([["box", "capsule"]]))
+
+
+def test_touch_and_approach_errors_in_closed_form():
+    (row,) = contact_trace.summarise(_record(), press=0.03)
+    assert row["trial"] == 7 and not row["success"] and row["failure"] == "no_seal_or_lift"
+    (touch,) = row["touches"]
+    # the last Approach tick (5): the cup 20 mm beside the line, 10 mm short of the surface point along the axis
+    assert touch == dict(t=0.6, object=1, geom="capsule", normal_vs_tool_deg=30.0, tool_vs_target_deg=0.0,
+                         lateral_miss_mm=20.0, axial_mm=10.0)
+    (ap,) = row["approaches"]
+    assert ap["t"] == 0.2 and ap["duration"] == pytest.approx(0.3) and ap["touched"]
+    assert ap["lateral_axial_mm"] == {"0.0": [20.0, 100.0], "0.2": [20.0, 30.0]}  # ticks 2 and 4
+    tot = contact_trace.totals([row], align_max_deg=25.0)
+    assert tot["tilted_touches"] == 1 and tot["tilted_by_geom"] == {"capsule": 1} and tot["approach_timeouts"] == 0
+    assert contact_trace.totals([row], align_max_deg=35.0)["tilted_touches"] == 0
