@@ -31,12 +31,29 @@ def cell_trials(a):
     return cfg, cell, [int(x) for x in a.trials.split(",")]
 
 
-def episodes(a):
-    """(sweep config, cell, trial indices, loop.Episodes on C MuJoCo at the full preset) for the parsed args."""
+def loop_config(variant: str = "base"):
+    """The full preset's loop.LoopConfig with agent_ab.py's controller overrides (`variant`, 'base': none)."""
+    import dataclasses
+
+    from agent_ab import apply_overrides
+
+    from dbpf_jax import loop
+
+    lc = loop.LoopConfig.quality("full")
+    return dataclasses.replace(lc, agent=apply_overrides(lc.agent, variant))
+
+
+def variant_tag(variant: str) -> str:
+    """A file-name suffix for a variant: '' for 'base', else '_' and its non-alphanumerics as '_'."""
+    return "" if variant == "base" else "_" + "".join(ch if ch.isalnum() else "_" for ch in variant)
+
+
+def episodes(a, variant: str = "base"):
+    """(sweep config, cell, trial indices, loop.Episodes on C MuJoCo at the full preset with `variant`)."""
     from dbpf_jax import loop
 
     cfg, cell, trials = cell_trials(a)
-    return cfg, cell, trials, loop.Episodes(cell, "cpu", loop.LoopConfig.quality("full"))
+    return cfg, cell, trials, loop.Episodes(cell, "cpu", loop_config(variant))
 
 
 def run(a, cfg, cell, ep, trials, on_tick):

@@ -15,7 +15,6 @@ it, as where it touches the side of a round object below the chosen crest); and 
     python benchmarks/contact_trace.py --summarise RECORD.npz --out ...   (a record already run)
 """
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -136,17 +135,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="folder for contact_trace_<config>_cell<N>[_<variant>]_cpu.json")
     a = ap.parse_args(argv)
 
-    from agent_ab import apply_overrides
-
     from dbpf_jax import loop, sim
 
     cfg, cell, trials = _track.cell_trials(a)
-    lc = loop.LoopConfig.quality("full")
-    agent_cfg = apply_overrides(lc.agent, a.variant)
-    tag = "" if a.variant == "base" else "_" + "".join(ch if ch.isalnum() else "_" for ch in a.variant)
+    lc = _track.loop_config(a.variant)
     dest = Path(a.out)
     dest.mkdir(parents=True, exist_ok=True)
-    stem = dest / f"contact_trace_{a.config}_cell{a.cell}{tag}_cpu"
+    stem = dest / f"contact_trace_{a.config}_cell{a.cell}{_track.variant_tag(a.variant)}_cpu"
     run_s = None
     if a.summarise:
         z = dict(np.load(a.summarise, allow_pickle=False))
@@ -154,14 +149,14 @@ def main(argv=None) -> int:
             raise SystemExit(f"--summarise: {a.summarise} has no 'types' (object geom types); allowed: a record "
                              "written by this script")
     else:
-        ep = loop.Episodes(cell, "cpu", dataclasses.replace(lc, agent=agent_cfg))
+        ep = loop.Episodes(cell, "cpu", lc)
         t0 = time.perf_counter()
         results, z, types = record(ep, cfg, cell, a, trials)
         run_s = round(time.perf_counter() - t0, 1)
         z.update(trials=np.array(trials), success=np.array([r.success for r in results]),
                  failure=np.array([r.failure for r in results]), types=np.array(types))
         np.savez_compressed(f"{stem}.npz", **z)
-    rows = summarise(z, agent_cfg.task.press)
+    rows = summarise(z, lc.agent.task.press)
     align = sim.EnvConfig().align_max_deg
     out = dict(config=a.config, cell=cell.label(), trials=[int(x) for x in z["trials"]], variant=a.variant,
                run_s=run_s, align_max_deg=align, totals=totals(rows, align), trials_detail=rows)

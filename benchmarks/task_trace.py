@@ -43,15 +43,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="folder for task_trace_<config>[_<variant>]_cpu.json")
     a = ap.parse_args(argv)
 
-    import dataclasses
-
-    from agent_ab import apply_overrides
-
     from dbpf_jax import loop, task
 
-    cfg, cell, trials = _track.cell_trials(a)
-    lc = loop.LoopConfig.quality("full")
-    ep = loop.Episodes(cell, "cpu", dataclasses.replace(lc, agent=apply_overrides(lc.agent, a.variant)))
+    cfg, cell, trials, ep = _track.episodes(a, a.variant)
     tc = ep.cfg.agent.task
     decide_from = {int(task.Mode.OBSERVE), int(task.Mode.TRACK), int(task.Mode.SURPASS)}
     out = dict(config=a.config, cell=cell.label(), trials=trials, variant=a.variant, n_min=tc.n_min, m_min=tc.m_min,
@@ -93,8 +87,7 @@ def main(argv=None) -> int:
                               retries=sum(r["n_retry"] for r in rows))), flush=True)
     dest = Path(a.out)
     dest.mkdir(parents=True, exist_ok=True)
-    tag = "" if a.variant == "base" else "_" + "".join(ch if ch.isalnum() else "_" for ch in a.variant)
-    path = dest / f"task_trace_{a.config}{tag}_cpu.json"
+    path = dest / f"task_trace_{a.config}{_track.variant_tag(a.variant)}_cpu.json"
     path.write_text(json.dumps(out, indent=1))
     print("wrote", path)
     return 0
