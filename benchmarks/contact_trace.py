@@ -35,7 +35,7 @@ def record(ep, cfg, cell, a, trials):
     obj_g, obj_b = [int(x) for x in ids["obj_geom"]], [int(x) for x in ids["obj_body"]]
     bin_g = [int(x) for x in ids["bin_geoms"]]
     rec = {k: [] for k in ("t", "mode", "cup_dist", "cup_cos", "cup_pos", "cup_z", "tgt_pos", "tgt_z", "force",
-                           "bin_dist", "attached")}
+                           "bin_dist", "attached", "bin_pos")}
     types = []
     ft = np.zeros(6)
 
@@ -65,6 +65,7 @@ def record(ep, cfg, cell, a, trials):
         rec["force"].append(np.array([d.sensordata[int(ids["force_adr"]) + 2] for d in state.datas]))
         rec["bin_dist"].append(bd)
         rec["attached"].append(np.asarray(state.tick.attached).copy())
+        rec["bin_pos"].append(np.array([d.xpos[ep.bin_body] for d in state.datas]))
 
     results = _track.run(a, cfg, cell, ep, trials, on_tick)
     return results, {k: np.array(v) for k, v in rec.items()}, types
@@ -83,6 +84,19 @@ def summarise(z: dict, press: float) -> list[dict]:
         along = float(e @ tz)
         return float(np.linalg.norm(e - along * tz)), along
 
+    def motion_split(k, i, n=5):
+        """The lateral miss's component along the bin's motion over the last n ticks (mm; positive: the target
+        lies ahead of the cup, the cup lags the bin); None while the bin moves slower than 5 mm/s."""
+        k0 = max(k - n, 0)
+        v = (z["bin_pos"][k, i] - z["bin_pos"][k0, i]) / max(t[k] - t[k0], 1e-9)
+        v[2] = 0.0
+        if k == k0 or np.linalg.norm(v) < 0.005:
+            return None
+        tz = z["tgt_z"][k, i]
+        e = z["tgt_pos"][k, i] - press * tz - cp[k, i]
+        lat = e - (e @ tz) * tz
+        return round(1000 * float(lat @ (v / np.linalg.norm(v))), 1)
+
     out = []
     for i, trial in enumerate(z["trials"]):
         touches, approaches = [], []
@@ -91,11 +105,14 @@ def summarise(z: dict, press: float) -> list[dict]:
                 j = int(np.argmin(z["cup_dist"][k, i]))
                 lat, along = errors(k - 1, i)
                 tool_vs_tgt = np.degrees(np.arccos(np.clip(z["cup_z"][k, i] @ z["tgt_z"][k - 1, i], -1, 1)))
-                touches.append(dict(t=round(float(t[k]), 2), object=j, geom=str(z["types"][i][j]),
-                                    normal_vs_tool_deg=round(float(np.degrees(np.arccos(np.clip(
-                                        z["cup_cos"][k, i, j], -1, 1)))), 1),
-                                    tool_vs_target_deg=round(float(tool_vs_tgt), 1),
-                                    lateral_miss_mm=round(1000 * lat, 1), axial_mm=round(1000 * along, 1)))
+                touch = dict(t=round(float(t[k]), 2), object=j, geom=str(z["types"][i][j]),
+                             normal_vs_tool_deg=round(float(np.degrees(np.arccos(np.clip(
+                                 z["cup_cos"][k, i, j], -1, 1)))), 1),
+                             tool_vs_target_deg=round(float(tool_vs_tgt), 1),
+                             lateral_miss_mm=round(1000 * lat, 1), axial_mm=round(1000 * along, 1))
+                if "bin_pos" in z:  # records from before the bin's pose was kept have no motion split
+                    touch["miss_along_motion_mm"] = motion_split(k - 1, i)
+                touches.append(touch)
             if mode[k, i] == APP and mode[k - 1, i] != APP:
                 end = k
                 while end + 1 < len(t) and mode[end + 1, i] == APP:
@@ -117,9 +134,11 @@ def summarise(z: dict, press: float) -> list[dict]:
 def totals(rows: list[dict], align_max_deg: float) -> dict:
     touches = [x for r in rows for x in r["touches"]]
     lat = [x["lateral_miss_mm"] for x in touches]
+    along = [x["miss_along_motion_mm"] for x in touches if x.get("miss_along_motion_mm") is not None]
     return dict(picked=sum(r["success"] for r in rows), of=len(rows),
                 failures={f: sum(r["failure"] == f for r in rows) for f in sorted({r["failure"] for r in rows} - {""})},
                 touches=len(touches), lateral_miss_mm_median=round(float(np.median(lat)), 1) if lat else None,
+                **({} if not along else dict(miss_along_motion_mm_median=round(float(np.median(along)), 1))),
                 tilted_touches=sum(x["normal_vs_tool_deg"] > align_max_deg for x in touches),
                 tilted_by_geom={g: sum(x["normal_vs_tool_deg"] > align_max_deg and x["geom"] == g for x in touches)
                                 for g in sorted({x["geom"] for x in touches})},

@@ -52,6 +52,10 @@ class DBPFConfig:
             descending onto the pressed target drifts sideways: on Table III's small varying cell it touched
             6-46 mm beside the chosen point, and every failed seal there was on the lying capsule (r 33 mm),
             where 20-23 mm off its crest tilts the contact normal 27-36 deg, past the 25 deg seal limit.
+        approach_funnel: in Approach, the lateral error (m) at which the descent stops (task.funnel: the press
+            target's depth and the approach speed alpha_v scale down linearly from the axis to this distance
+            from it, so the cup converges sideways before it goes on down). None, the default: the press target
+            as Alg. 1 gives it.
         A quarter of the depth frame's candidates are drawn near the tracked target (perception.n_focus), so the
         choice can stay on it: with uniform draws only, the target's object often had no candidate that passed
         the filters, the choice jumped, and Alg. 1 answered Surpass (109 Surpass entries in 32 Table I episodes;
@@ -73,6 +77,7 @@ class DBPFConfig:
     grasp_depth: float = 0.015
     yaw_options: int = 1
     approach_lateral: float | None = None
+    approach_funnel: float | None = None
 
     def __post_init__(self):
         if self.task.n_min > self.intr.width * self.intr.height:
@@ -90,6 +95,8 @@ class DBPFConfig:
             raise ValueError(f"DBPFConfig.grasp_backoff entries must be in (0, 0.5] m, got {self.grasp_backoff}")
         if self.approach_lateral is not None and not 0.0 <= self.approach_lateral <= 1e4:
             raise ValueError(f"DBPFConfig.approach_lateral must be None or in [0, 1e4], got {self.approach_lateral}")
+        if self.approach_funnel is not None and not 0.001 <= self.approach_funnel <= 0.2:
+            raise ValueError(f"DBPFConfig.approach_funnel must be None or in [0.001, 0.2] m, got {self.approach_funnel}")
         if not 0.0 <= self.lookahead <= 2.0:
             raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
 
@@ -233,8 +240,12 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
         tracking = (jnp.max(jnp.abs(obs.q - prev_q)) < cfg.reanchor_q) & (state.ctrl.tick > 0)
         q_plan = jnp.where(tracking, prev_q, obs.q)
         qd_plan = jnp.where(tracking, prev_qd, obs.qd)
-        o = Observation(q=q_plan, qd=qd_plan, T_target=out.T_target, v_bin=jnp.where(out.w_vel > 0, v_bin, 0.0),
-                        bin_pose=bin_pose, weights=w, alpha_v=jnp.where(approach, tc.alpha_v, 0.0))
+        T_target, alpha_v = out.T_target, jnp.where(approach, tc.alpha_v, 0.0)
+        if cfg.approach_funnel is not None:  # static: without it nothing is traced
+            T_f, g = task.funnel(out.T_target, T_tool[:3, 3], jnp.float32(cfg.approach_funnel))
+            T_target, alpha_v = jnp.where(approach, T_f, T_target), alpha_v * g
+        o = Observation(q=q_plan, qd=qd_plan, T_target=T_target, v_bin=jnp.where(out.w_vel > 0, v_bin, 0.0),
+                        bin_pose=bin_pose, weights=w, alpha_v=alpha_v)
         cs, cmd = c_step(state.ctrl, o)
         n_empty = state.n_empty + (depth_tick & ~p.found).astype(jnp.int32)
         new = DBPFState(kf=kf, task=ts, ctrl=cs, perception=p, key=key,

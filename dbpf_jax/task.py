@@ -231,6 +231,28 @@ def _observe_pose(cfg: TaskConfig, T_bin: jax.Array, x_tool: jax.Array) -> jax.A
     return T.at[:3, 3].set(T_bin[:3, 3] + jnp.array([0.0, 0.0, cfg.observe_height]))
 
 
+def funnel(T_press: jax.Array, p_tool: jax.Array, width: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Approach target that converges across its axis before it descends (DBPFConfig.approach_funnel).
+
+    With e the tool's distance from the press target's approach line (its z axis through it) and
+    g = clip(1 - e / width, 0, 1), the target keeps its lateral place and orientation, and its depth along the
+    axis is the tool's own plus g of the rest: on the line (g = 1) the press target itself, `width` or more
+    beside it (g = 0) the point on the line at the tool's depth, so the cup moves only sideways until it is back
+    within the funnel. g also scales the approach speed of Eq. 10's v_appr.
+
+    Args:
+        T_press: (4, 4) the Approach (press) target; p_tool: (3,) tool position; width: () m, > 0.
+    Returns:
+        (T (4, 4), g ()).
+    """
+    n = T_press[:3, 2]
+    d = p_tool - T_press[:3, 3]
+    a = jnp.dot(d, n)  # tool depth against the press point along the axis (< 0: short of it)
+    e = jnp.sqrt(jnp.maximum(jnp.dot(d, d) - a * a, 0.0))
+    g = jnp.clip(1.0 - e / width, 0.0, 1.0)
+    return T_press.at[:3, 3].add((1.0 - g) * a * n), g
+
+
 def task_step(cfg: TaskConfig, abl: Ablation, st: TaskState, u: TaskInputs) -> tuple[TaskState, TaskOutput]:
     """One 50 Hz tick of the task model. Pure; vmappable over episodes."""
     mode = st.mode

@@ -43,3 +43,27 @@ def test_touch_and_approach_errors_in_closed_form():
     tot = contact_trace.totals([row], align_max_deg=25.0)
     assert tot["tilted_touches"] == 1 and tot["tilted_by_geom"] == {"capsule": 1} and tot["approach_timeouts"] == 0
     assert contact_trace.totals([row], align_max_deg=35.0)["tilted_touches"] == 0
+
+
+@pytest.mark.parametrize("v, want", [((0.1, 0.0), -20.0), ((-0.1, 0.0), 20.0), ((0.0, 0.1), 0.0),
+                                     ((0.002, 0.0), None)])
+def test_miss_split_along_the_bins_motion(v, want):
+    """The cup lies 20 mm on +x of the target's approach line: a bin moving along +x has the cup 20 mm ahead
+    (-20: the target behind it), along -x 20 mm behind, along y none of the miss is along the motion; under
+    5 mm/s there is no direction to split along."""
+    z = _record()
+    t = z["t"]
+    z["bin_pos"] = np.stack([np.array([[v[0] * s, v[1] * s, 0.05]]) for s in t])
+    (touch,) = contact_trace.summarise(z, press=0.03)[0]["touches"]
+    assert touch["lateral_miss_mm"] == 20.0
+    if want is None:
+        assert touch["miss_along_motion_mm"] is None
+    else:
+        assert touch["miss_along_motion_mm"] == pytest.approx(want, abs=1e-6)
+    tot = contact_trace.totals([contact_trace.summarise(z, press=0.03)[0]], align_max_deg=25.0)
+    assert ("miss_along_motion_mm_median" in tot) == (want is not None)
+
+
+def test_old_records_have_no_motion_split():
+    (touch,) = contact_trace.summarise(_record(), press=0.03)[0]["touches"]
+    assert "miss_along_motion_mm" not in touch

@@ -7,7 +7,7 @@ import pytest
 
 from dbpf_jax.poses import suction_pose
 from dbpf_jax.task import (Ablation, Mode, Perception, TaskConfig, TaskInputs, init_task, resight,
-                           scaled_n_min, target_seen, task_step)
+                           funnel, scaled_n_min, target_seen, task_step)
 
 CFG = TaskConfig(n_min=100)
 S_OPT = suction_pose(jnp.array([0.5, 0.0, 0.1]), jnp.array([0.0, 0.0, 1.0]))
@@ -146,9 +146,25 @@ def test_surpass_leads_the_tracked_target_without_running_away():
 
 
 @pytest.mark.parametrize("field, value", [("grasp_depth", -0.01), ("grasp_depth", 0.2), ("grasp_clearance", 0.5),
-                                          ("grasp_backoff", (0.0,)), ("lookahead", 3.0), ("depth_every", 0)])
+                                          ("grasp_backoff", (0.0,)), ("lookahead", 3.0), ("depth_every", 0),
+                                          ("approach_funnel", 0.0), ("approach_funnel", 0.5),
+                                          ("approach_lateral", -1.0)])
 def test_dbpf_config_bad_values_name_the_field(field, value):
     from dbpf_jax.agent import DBPFConfig
 
     with pytest.raises(ValueError, match=f"DBPFConfig.{field} (entries )?must"):
         DBPFConfig(**{field: value})
+
+
+@pytest.mark.parametrize("lateral, want_g", [(0.0, 1.0), (0.005, 0.75), (0.01, 0.5), (0.02, 0.0), (0.05, 0.0)])
+def test_funnel_holds_the_depth_until_the_cup_is_back_near_the_axis(lateral, want_g):
+    """A tilted press target; the tool 120 mm short of it along its axis and `lateral` beside it, width 20 mm:
+    g = 1 - lateral / width clipped to [0, 1], the target on its line at depth (1 - g) * -120 mm, same rotation."""
+    T = np.asarray(suction_pose(jnp.array([0.5, 0.1, 0.05]), jnp.array([0.3, -0.2, 1.0])), np.float64)
+    n, side = T[:3, 2], T[:3, 0]
+    p_tool = T[:3, 3] - 0.12 * n + lateral * side
+    Tf, g = funnel(jnp.asarray(T, jnp.float32), jnp.asarray(p_tool, jnp.float32), jnp.float32(0.02))
+    assert float(g) == pytest.approx(want_g, abs=1e-5)
+    np.testing.assert_allclose(np.asarray(Tf[:3, 3]), T[:3, 3] - (1.0 - want_g) * 0.12 * n, atol=2e-6)
+    np.testing.assert_allclose(np.asarray(Tf[:3, :3]), T[:3, :3], atol=0)
+    np.testing.assert_allclose(np.asarray(Tf[3]), [0, 0, 0, 1], atol=0)
