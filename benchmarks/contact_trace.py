@@ -34,8 +34,9 @@ def record(ep, cfg, cell, a, trials):
     cup_g, cup_b, site = int(ids["cup_geom"]), int(ids["cup_body"]), int(ids["tool_site"])
     obj_g, obj_b = [int(x) for x in ids["obj_geom"]], [int(x) for x in ids["obj_body"]]
     bin_g = [int(x) for x in ids["bin_geoms"]]
+    arm_q = np.asarray(ids["arm_qpos"])
     rec = {k: [] for k in ("t", "mode", "cup_dist", "cup_cos", "cup_pos", "cup_z", "tgt_pos", "tgt_z", "force",
-                           "bin_dist", "attached", "bin_pos")}
+                           "bin_dist", "attached", "bin_pos", "d_dynamic", "q", "q_cmd", "cost")}
     types = []
     ft = np.zeros(6)
 
@@ -66,6 +67,10 @@ def record(ep, cfg, cell, a, trials):
         rec["bin_dist"].append(bd)
         rec["attached"].append(np.asarray(state.tick.attached).copy())
         rec["bin_pos"].append(np.array([d.xpos[ep.bin_body] for d in state.datas]))
+        rec["d_dynamic"].append(np.asarray(cmd.d_dynamic).copy())
+        rec["q"].append(np.array([d.qpos[arm_q] for d in state.datas]))  # measured joints, and the command
+        rec["q_cmd"].append(np.asarray(cmd.q).copy())
+        rec["cost"].append(np.asarray(cmd.cost).copy())  # the plan's cost terms, costs.TERMS order
 
     results = _track.run(a, cfg, cell, ep, trials, on_tick)
     return results, {k: np.array(v) for k, v in rec.items()}, types
@@ -123,9 +128,21 @@ def summarise(z: dict, press: float) -> list[dict]:
                     if kk <= end:
                         lat, along = errors(kk, i)
                         at[str(s)] = [round(1000 * lat, 1), round(1000 * along, 1)]
-                approaches.append(dict(t=round(float(t[k]), 2), duration=round(float(t[end] - t[k]), 2),
-                                       touched=bool(end + 1 < len(t) and mode[end + 1, i] == PICK),
-                                       lateral_axial_mm=at))
+                app = dict(t=round(float(t[k]), 2), duration=round(float(t[end] - t[k]), 2),
+                           touched=bool(end + 1 < len(t) and mode[end + 1, i] == PICK), lateral_axial_mm=at)
+                app["lateral_mm_median"] = round(1000 * float(np.median([errors(kk, i)[0]
+                                                                         for kk in range(k, end + 1)])), 1)
+                if "d_dynamic" in z:  # the planner's smallest arm-bin distance along its mean trajectory
+                    dd = z["d_dynamic"][k:end + 1, i]
+                    app["d_dynamic_mm_min"] = round(1000 * float(dd.min()), 1)
+                    app["d_dynamic_mm_median"] = round(1000 * float(np.median(dd)), 1)
+                    app["plan_in_bin_frac"] = round(float(np.mean(dd < 0.0)), 3)
+                if "cost" in z:  # the plan's cost terms (costs.TERMS), median over the Approach's ticks
+                    from dbpf_jax.costs import TERMS
+                    c = z["cost"][k:end + 1, i]
+                    app["plan_cost_median"] = {n: round(float(np.median(c[:, j])), 2) for j, n in enumerate(TERMS)}
+                    app["plan_bounds_frac"] = round(float(np.mean(c[:, TERMS.index("bounds")] > 1e-6)), 3)
+                approaches.append(app)
         out.append(dict(trial=int(trial), success=bool(z["success"][i]), failure=str(z["failure"][i]),
                         touches=touches, approaches=approaches))
     return out
@@ -143,7 +160,19 @@ def totals(rows: list[dict], align_max_deg: float) -> dict:
                 tilted_by_geom={g: sum(x["normal_vs_tool_deg"] > align_max_deg and x["geom"] == g for x in touches)
                                 for g in sorted({x["geom"] for x in touches})},
                 approach_timeouts=sum(not ap["touched"] and ap["duration"] >= 3.99 for r in rows
-                                      for ap in r["approaches"]))
+                                      for ap in r["approaches"]),
+                **_approach_totals([ap for r in rows for ap in r["approaches"]]))
+
+
+def _approach_totals(aps: list[dict]) -> dict:
+    """Medians over the Approaches of their per-tick lateral error, and the means of the plan fractions."""
+    if not aps:
+        return {}
+    out = dict(approach_lateral_mm_median=round(float(np.median([a["lateral_mm_median"] for a in aps])), 1))
+    for k in ("plan_in_bin_frac", "plan_bounds_frac"):
+        if all(k in a for a in aps):
+            out[k + "_mean"] = round(float(np.mean([a[k] for a in aps])), 3)
+    return out
 
 
 def main(argv=None) -> int:

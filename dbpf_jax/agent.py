@@ -152,6 +152,7 @@ class DBPFCommand:
     T_target: jax.Array  # (4, 4) s_tar given to the optimiser
     safe_stop: jax.Array  # () bool
     d_dynamic: jax.Array  # () smallest sphere-bin distance along the plan (m)
+    cost: jax.Array  # (5,) the plan's terms summed over the horizon, costs.TERMS order (NaN: no optimiser)
 
 
 def make_params(panda: robot.Panda, bin_size, bin_z: float, static_centres, static_halves, static_rot,
@@ -251,7 +252,7 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
         new = DBPFState(kf=kf, task=ts, ctrl=cs, perception=p, key=key,
                         n_frames=state.n_frames + jnp.asarray(depth_tick, jnp.int32), n_empty=n_empty)
         return new, DBPFCommand(q=cmd.q, qd=cmd.qd, vacuum=out.vacuum, mode=out.mode, T_target=out.T_target,
-                                safe_stop=cmd.safe_stop, d_dynamic=cmd.d_dynamic)
+                                safe_stop=cmd.safe_stop, d_dynamic=cmd.d_dynamic, cost=cmd.cost)
 
     return init, step
 

@@ -67,3 +67,23 @@ def test_miss_split_along_the_bins_motion(v, want):
 def test_old_records_have_no_motion_split():
     (touch,) = contact_trace.summarise(_record(), press=0.03)[0]["touches"]
     assert "miss_along_motion_mm" not in touch
+
+
+def test_approach_reports_the_plans_bin_distance():
+    """d_dynamic over the Approach ticks 2-5 (10, -5, 20, 30 mm): min -5, median 15; none outside them counts."""
+    z = _record()
+    z["d_dynamic"] = np.array([[-0.5], [-0.5], [0.01], [-0.005], [0.02], [0.03], [-0.5], [-0.5], [-0.5], [-0.5]])
+    (ap,) = contact_trace.summarise(z, press=0.03)[0]["approaches"]
+    assert ap["d_dynamic_mm_min"] == -5.0 and ap["d_dynamic_mm_median"] == 15.0
+    assert ap["plan_in_bin_frac"] == 0.25 and ap["lateral_mm_median"] == 20.0
+    cost = np.zeros((10, 1, 5))
+    cost[:, 0, 0] = np.arange(10.0)  # pose: 2, 3, 4, 5 in Approach
+    cost[3, 0, 2] = 7.0  # bounds active at one of the four
+    z["cost"] = cost
+    (ap,) = contact_trace.summarise(z, press=0.03)[0]["approaches"]
+    assert ap["plan_cost_median"] == {"pose": 3.5, "vel": 0.0, "bounds": 0.0, "env": 0.0, "self": 0.0}
+    assert ap["plan_bounds_frac"] == 0.25
+    tot = contact_trace.totals(contact_trace.summarise(z, press=0.03), align_max_deg=25.0)
+    assert tot["approach_lateral_mm_median"] == 20.0
+    assert tot["plan_in_bin_frac_mean"] == 0.25 and tot["plan_bounds_frac_mean"] == 0.25
+    assert "d_dynamic_mm_min" not in contact_trace.summarise(_record(), press=0.03)[0]["approaches"][0]
