@@ -76,6 +76,19 @@ def record(ep, cfg, cell, a, trials):
     return results, {k: np.array(v) for k, v in rec.items()}, types
 
 
+def command_positions(q_cmd: np.ndarray) -> np.ndarray:
+    """Tool positions (ticks, B, 3) of the commanded joints (ticks, B, 7), by the controller's own FK."""
+    import jax
+    import jax.numpy as jnp
+
+    from dbpf_jax import robot
+
+    panda = robot.load_panda()
+    fk = jax.jit(jax.vmap(lambda q: robot.tool_pose(panda, q)[:3, 3]))
+    flat = np.asarray(fk(jnp.asarray(q_cmd.reshape(-1, 7), jnp.float32)))
+    return flat.reshape(q_cmd.shape[:-1] + (3,))
+
+
 def summarise(z: dict, press: float) -> list[dict]:
     """Per trial: outcome, every Pick's first touch and every Approach's errors (see the module docstring)."""
     from dbpf_jax import task
@@ -83,9 +96,9 @@ def summarise(z: dict, press: float) -> list[dict]:
     t, mode, cp = z["t"], z["mode"], z["cup_pos"]
     APP, PICK = int(task.Mode.APPROACH), int(task.Mode.PICK)
 
-    def errors(k, i):  # the target's surface point is the press pose backed off along its axis
+    def errors(k, i, pos=cp):  # the target's surface point is the press pose backed off along its axis
         tz = z["tgt_z"][k, i]
-        e = z["tgt_pos"][k, i] - press * tz - cp[k, i]
+        e = z["tgt_pos"][k, i] - press * tz - pos[k, i]
         along = float(e @ tz)
         return float(np.linalg.norm(e - along * tz)), along
 
@@ -132,6 +145,13 @@ def summarise(z: dict, press: float) -> list[dict]:
                            touched=bool(end + 1 < len(t) and mode[end + 1, i] == PICK), lateral_axial_mm=at)
                 app["lateral_mm_median"] = round(1000 * float(np.median([errors(kk, i)[0]
                                                                          for kk in range(k, end + 1)])), 1)
+                if "cmd_pos" in z:  # the commanded tool (FK of the command): the plan's own lateral error, and
+                    # how far the measured tool is from the command it was sent the tick before (the servo's gap)
+                    cmd = z["cmd_pos"]
+                    app["plan_lateral_mm_median"] = round(1000 * float(np.median(
+                        [errors(kk, i, cmd)[0] for kk in range(k, end + 1)])), 1)
+                    app["servo_gap_mm_median"] = round(1000 * float(np.median(
+                        [np.linalg.norm(cp[kk, i] - cmd[kk - 1, i]) for kk in range(max(k, 1), end + 1)])), 1)
                 if "d_dynamic" in z:  # the planner's smallest arm-bin distance along its mean trajectory
                     dd = z["d_dynamic"][k:end + 1, i]
                     app["d_dynamic_mm_min"] = round(1000 * float(dd.min()), 1)
@@ -169,6 +189,9 @@ def _approach_totals(aps: list[dict]) -> dict:
     if not aps:
         return {}
     out = dict(approach_lateral_mm_median=round(float(np.median([a["lateral_mm_median"] for a in aps])), 1))
+    for k in ("plan_lateral_mm", "servo_gap_mm"):
+        if all(k + "_median" in a for a in aps):
+            out[k + "_median"] = round(float(np.median([a[k + "_median"] for a in aps])), 1)
     for k in ("plan_in_bin_frac", "plan_bounds_frac"):
         if all(k in a for a in aps):
             out[k + "_mean"] = round(float(np.mean([a[k] for a in aps])), 3)
@@ -204,6 +227,8 @@ def main(argv=None) -> int:
         z.update(trials=np.array(trials), success=np.array([r.success for r in results]),
                  failure=np.array([r.failure for r in results]), types=np.array(types))
         np.savez_compressed(f"{stem}.npz", **z)
+    if "q_cmd" in z:
+        z["cmd_pos"] = command_positions(z["q_cmd"])
     rows = summarise(z, lc.agent.task.press)
     align = sim.EnvConfig().align_max_deg
     out = dict(config=a.config, cell=cell.label(), trials=[int(x) for x in z["trials"]], variant=a.variant,

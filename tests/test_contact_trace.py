@@ -87,3 +87,15 @@ def test_approach_reports_the_plans_bin_distance():
     assert tot["approach_lateral_mm_median"] == 20.0
     assert tot["plan_in_bin_frac_mean"] == 0.25 and tot["plan_bounds_frac_mean"] == 0.25
     assert "d_dynamic_mm_min" not in contact_trace.summarise(_record(), press=0.03)[0]["approaches"][0]
+
+
+def test_plan_and_servo_split():
+    """The command of each tick is the next tick's measured tool plus 3 mm along x: the servo's gap is 3 mm and
+    the commanded tool lies 23 mm beside the line, against the measured 20 mm."""
+    z = _record()
+    nxt = np.concatenate([z["cup_pos"][1:], z["cup_pos"][-1:]])
+    z["cmd_pos"] = nxt + np.array([0.003, 0.0, 0.0])
+    (ap,) = contact_trace.summarise(z, press=0.03)[0]["approaches"]
+    assert ap["servo_gap_mm_median"] == 3.0 and ap["plan_lateral_mm_median"] == 23.0 and ap["lateral_mm_median"] == 20.0
+    tot = contact_trace.totals(contact_trace.summarise(z, press=0.03), align_max_deg=25.0)
+    assert tot["servo_gap_mm_median"] == 3.0 and tot["plan_lateral_mm_median"] == 23.0
