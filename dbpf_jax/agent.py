@@ -55,7 +55,9 @@ class DBPFConfig:
         approach_funnel: in Approach, the lateral error (m) at which the descent stops (task.funnel: the press
             target's depth and the approach speed alpha_v scale down linearly from the axis to this distance
             from it, so the cup converges sideways before it goes on down). None, the default: the press target
-            as Alg. 1 gives it.
+            as Alg. 1 gives it. At 0.02 on Table III's small varying cell: 6 of 16 picked (12 without), 21
+            Approaches timed out: the plan's own lateral wander (20-60 mm, benchmarks/README.md) keeps the cup
+            outside the funnel; the miss is not a lag the funnel could remove.
         A quarter of the depth frame's candidates are drawn near the tracked target (perception.n_focus), so the
         choice can stay on it: with uniform draws only, the target's object often had no candidate that passed
         the filters, the choice jumped, and Alg. 1 answered Surpass (109 Surpass entries in 32 Table I episodes;
