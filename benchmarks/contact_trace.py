@@ -92,15 +92,21 @@ def command_positions(q_cmd: np.ndarray) -> np.ndarray:
 def summarise(z: dict, press: float) -> list[dict]:
     """Per trial: outcome, every Pick's first touch and every Approach's errors (see the module docstring)."""
     from dbpf_jax import task
+    from dbpf_jax.costs import TERMS
 
     t, mode, cp = z["t"], z["mode"], z["cup_pos"]
     APP, PICK = int(task.Mode.APPROACH), int(task.Mode.PICK)
 
-    def errors(k, i, pos=cp):  # the target's surface point is the press pose backed off along its axis
+    def split(k, i, pos=cp):  # the target's surface point is the press pose backed off along its axis
+        """(lateral error vector (3,), axial error) of the tool at `pos` against the target at tick k."""
         tz = z["tgt_z"][k, i]
         e = z["tgt_pos"][k, i] - press * tz - pos[k, i]
         along = float(e @ tz)
-        return float(np.linalg.norm(e - along * tz)), along
+        return e - along * tz, along
+
+    def errors(k, i, pos=cp):
+        lat, along = split(k, i, pos)
+        return float(np.linalg.norm(lat)), along
 
     def motion_split(k, i, n=5):
         """The lateral miss's component along the bin's motion over the last n ticks (mm; positive: the target
@@ -110,10 +116,7 @@ def summarise(z: dict, press: float) -> list[dict]:
         v[2] = 0.0
         if k == k0 or np.linalg.norm(v) < 0.005:
             return None
-        tz = z["tgt_z"][k, i]
-        e = z["tgt_pos"][k, i] - press * tz - cp[k, i]
-        lat = e - (e @ tz) * tz
-        return round(1000 * float(lat @ (v / np.linalg.norm(v))), 1)
+        return round(1000 * float(split(k, i)[0] @ (v / np.linalg.norm(v))), 1)
 
     out = []
     for i, trial in enumerate(z["trials"]):
@@ -158,7 +161,6 @@ def summarise(z: dict, press: float) -> list[dict]:
                     app["d_dynamic_mm_median"] = round(1000 * float(np.median(dd)), 1)
                     app["plan_in_bin_frac"] = round(float(np.mean(dd < 0.0)), 3)
                 if "cost" in z:  # the plan's cost terms (costs.TERMS), median over the Approach's ticks
-                    from dbpf_jax.costs import TERMS
                     c = z["cost"][k:end + 1, i]
                     app["plan_cost_median"] = {n: round(float(np.median(c[:, j])), 2) for j, n in enumerate(TERMS)}
                     app["plan_bounds_frac"] = round(float(np.mean(c[:, TERMS.index("bounds")] > 1e-6)), 3)
