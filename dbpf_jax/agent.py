@@ -36,6 +36,11 @@ class DBPFConfig:
         The MPPI noise is sigma = 0.5 rad/s^2 instead of STORM's sqrt(0.005): with STORM's, the mean follows a
         moving target too slowly (about 3.5 s to cross the cell, against 2 s); the selection keeps its choice
         more strongly (w_consistency 0.15) so the target does not jump between equally good candidates.
+        MPPI's temperature is beta = 10, not STORM's 1: the samples' costs differ by tens to thousands, so at 1
+        the softmax is an argmin over 500 noisy samples and the mean plan jumps from tick to tick (through the
+        estimated bin in 12-16 % of Approach ticks, past a soft joint bound in 43-45 %; at 10: 5 % and 3-5 %).
+        Paired A/Bs on Table III's cells 3, 6, 18 and 22, 16 seeds each, C MuJoCo: 42 -> 57 of 64 picked, 2 / 17
+        discordant, exact McNemar p 7e-4, no cell worse (benchmarks/README.md).
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
         grasp_clearance: candidates whose wrist (link 7, flange, tool and camera spheres: rigid with the tool
@@ -64,7 +69,7 @@ class DBPFConfig:
         85 with the focus; the same success rate).
     """
 
-    controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5))
+    controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5, beta=10.0))
     task: task.TaskConfig = task.TaskConfig(n_min=task.scaled_n_min(96, 54))  # Alg. 1's 1024 at 640 x 480
     select: sel.SelectConfig = sel.SelectConfig(w_consistency=0.15)
     perception: perc.PerceptionConfig = perc.PerceptionConfig(n_focus=16)
@@ -107,7 +112,7 @@ class DBPFConfig:
         """A small preset for CPU tests and demos: low camera resolution and few MPPI samples."""
         intr = perc.d435_depth(width, height)
         return DBPFConfig(controller=ControllerConfig(mppi=MPPIConfig(num_samples=particles, horizon=horizon, knots=min(8, horizon),
-                                                                    sigma=0.5)),
+                                                                    sigma=0.5, beta=10.0)),
                           task=task.TaskConfig(n_min=task.scaled_n_min(width, height)),
                           perception=perc.PerceptionConfig(n_candidates=32, n_focus=8), intr=intr)
 
