@@ -39,8 +39,8 @@ class DBPFConfig:
         MPPI's temperature is beta = 10, not STORM's 1: the samples' costs differ by tens to thousands, so at 1
         the softmax is an argmin over 500 noisy samples and the mean plan jumps from tick to tick (through the
         estimated bin in 12-16 % of Approach ticks, past a soft joint bound in 43-45 %; at 10: 5 % and 3-5 %).
-        Paired A/Bs on Table III's cells 3, 6, 18 and 22, 16 seeds each, C MuJoCo: 42 -> 57 of 64 picked, 2 / 17
-        discordant, exact McNemar p 7e-4, no cell worse (benchmarks/README.md).
+        Paired A/Bs on Table III's cells 3, 6, 18, 22 and Table I's cell, 16 seeds each, C MuJoCo: 56 -> 73 of
+        80 picked, 2 / 19 discordant, exact McNemar p 2e-4, no cell worse (benchmarks/README.md).
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
         grasp_clearance: candidates whose wrist (link 7, flange, tool and camera spheres: rigid with the tool
