@@ -111,8 +111,9 @@ class DBPFConfig:
     def fast(width: int = 64, height: int = 36, particles: int = 128, horizon: int = 20) -> "DBPFConfig":
         """A small preset for CPU tests and demos: low camera resolution and few MPPI samples."""
         intr = perc.d435_depth(width, height)
-        return DBPFConfig(controller=ControllerConfig(mppi=MPPIConfig(num_samples=particles, horizon=horizon, knots=min(8, horizon),
-                                                                    sigma=0.5, beta=10.0)),
+        mppi = dataclasses.replace(DBPFConfig.controller.mppi, num_samples=particles, horizon=horizon,
+                                   knots=min(8, horizon))  # the default's sigma and beta
+        return DBPFConfig(controller=ControllerConfig(mppi=mppi),
                           task=task.TaskConfig(n_min=task.scaled_n_min(width, height)),
                           perception=perc.PerceptionConfig(n_candidates=32, n_focus=8), intr=intr)
 

@@ -37,10 +37,8 @@ class MPPIConfig:
         dt_last: step at the end of the horizon (s); steps rise linearly over the second half.
         iterations: MPPI iterations per control tick.
         beta: temperature of the softmax over trajectory costs. STORM's 1 (the default here) makes it an argmin
-            wherever samples differ by tens of cost units, as in DBPF's Approach; DBPF's config uses 10, which
-            stopped the mean plan crossing the bin and the joint bounds (12-16 % -> 5 %, 43-45 % -> 3-5 % of
-            Approach ticks) and picked 57 of 64 against 42 on four Table III cells (2 / 17 discordant, exact
-            McNemar p 7e-4; benchmarks/README.md).
+            wherever samples differ by tens of cost units, as in DBPF's Approach; DBPF's config uses 10
+            (agent.DBPFConfig says why, with the A/B record).
         gamma: discount of step costs along the horizon.
         step_size: mean update step (STORM 0.98).
         sigma: standard deviation of the acceleration noise (rad/s^2); STORM: init_cov 0.005.
