@@ -57,6 +57,8 @@ class DBPFConfig:
             descending onto the pressed target drifts sideways: on Table III's small varying cell it touched
             6-46 mm beside the chosen point, and every failed seal there was on the lying capsule (r 33 mm),
             where 20-23 mm off its crest tilts the contact normal 27-36 deg, past the 25 deg seal limit.
+            At 50 and beta 10 it halves that miss, but five cells of 16 seeds pick 1 / 4 discordant (p 0.38)
+            with one hover stall, so it stays off until the GPU A/B (benchmarks/README.md).
         approach_funnel: in Approach, the lateral error (m) at which the descent stops (task.funnel: the press
             target's depth and the approach speed alpha_v scale down linearly from the axis to this distance
             from it, so the cup converges sideways before it goes on down). None, the default: the press target
