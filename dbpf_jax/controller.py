@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dbpf_jax import collision, costs, mppi
+from dbpf_jax import collision, costs, mppi, robot
 from dbpf_jax.costs import CostWeights
 from dbpf_jax.robot import Panda
 
@@ -30,11 +30,21 @@ class ControllerConfig:
         mppi: the optimiser's settings; mppi.dt_first is also the control period (50 Hz).
         max_acc: bound of the sampled joint accelerations (rad/s^2), also capped at 95 % of the Franka limits.
         brake: fraction of the Franka acceleration limit assumed when braking before a position limit.
+        task_noise: None (default): the joint accelerations are sampled with isotropic noise, as STORM. A
+            number `lin` (m/rad): the noise is drawn in the tool's task space at the current joints instead and
+            mapped by the damped pseudo-inverse of the tool Jacobian J (6 x 7), plus noise in J's null space:
+            eps_q = sigma (J^+ diag(lin, lin, lin, 1, 1, 1) e_6 + task_noise_null (I - J^+ J) e_7), e ~ N(0, I).
+            Isotropic joint noise moves the cup mostly along the arm's strong directions (the large eigenvectors
+            of J J^T), so the weighted mean drifts along them wherever the cost is flat across the target
+            (benchmarks/README.md).
+        task_noise_null: with task_noise, the scale of the null-space part (the arm's self-motion).
     """
 
     mppi: mppi.MPPIConfig = mppi.MPPIConfig()
     max_acc: float = 5.0
     brake: float = 0.5
+    task_noise: float | None = None
+    task_noise_null: float = 1.0
 
     @property
     def dt_ctrl(self) -> float:
@@ -45,6 +55,10 @@ class ControllerConfig:
             raise ValueError(f"ControllerConfig.max_acc must be > 0 rad/s^2, got {self.max_acc}")
         if not 0 < self.brake <= 1:
             raise ValueError(f"ControllerConfig.brake must be in (0, 1], got {self.brake}")
+        if self.task_noise is not None and not 0 < self.task_noise <= 10:
+            raise ValueError(f"ControllerConfig.task_noise must be None or in (0, 10] m/rad, got {self.task_noise}")
+        if not 0 <= self.task_noise_null <= 10:
+            raise ValueError(f"ControllerConfig.task_noise_null must be in [0, 10], got {self.task_noise_null}")
 
 
 @flax.struct.dataclass
@@ -144,6 +158,16 @@ def project_command(panda: Panda, q: jax.Array, qd: jax.Array, qd_des: jax.Array
     return jnp.clip(q + v * dt, panda.q_min, panda.q_max), v
 
 
+def task_noise_map(panda: Panda, q: jax.Array, linear: float, null: float, damping: float = 1e-3) -> jax.Array:
+    """(7, 13) noise map of ControllerConfig.task_noise at joints q: [J^+ diag(linear x3, 1 x3), null N], with
+    J^+ = J^T (J J^T + damping I)^-1 the damped pseudo-inverse of the tool Jacobian and N = I - J^+ J."""
+    J = robot.jacobian(panda, q)
+    Jp = J.T @ jnp.linalg.inv(J @ J.T + damping * jnp.eye(6, dtype=J.dtype))  # (7, 6)
+    S = jnp.asarray([linear] * 3 + [1.0] * 3, J.dtype)
+    N = jnp.eye(7, dtype=J.dtype) - Jp @ J
+    return jnp.concatenate([Jp * S[None], null * N], axis=1)
+
+
 def make_controller(cfg: ControllerConfig, params: ControllerParams):
     """Build the pure (init, step) pair.
 
@@ -176,7 +200,10 @@ def make_controller(cfg: ControllerConfig, params: ControllerParams):
             return costs.stage_costs(panda, params.static, params.bin_cuboids, params.bin_z, roll.q, roll.qd,
                                      roll.qdd, roll.t, T_target, bin_pose, v_bin, alpha_v, obs.weights)
 
-        ms, sample_costs, aux = mppi.iterate(state.mppi, q, qd, cost_fn, mcfg, -u_max, u_max)
+        noise_map = None
+        if cfg.task_noise is not None:  # static: without it nothing is traced
+            noise_map = task_noise_map(panda, q, cfg.task_noise, cfg.task_noise_null)
+        ms, sample_costs, aux = mppi.iterate(state.mppi, q, qd, cost_fn, mcfg, -u_max, u_max, noise_map)
         n_bad = jnp.sum(~jnp.all(jnp.isfinite(sample_costs), axis=-1))
         mean_ok = jnp.all(jnp.isfinite(ms.mean))
         safe_stop = ~(obs_ok & inputs_ok & mean_ok)

@@ -126,11 +126,19 @@ def integrate(q0: jax.Array, qd0: jax.Array, qdd: jax.Array, dt: jax.Array) -> t
     return q, qd
 
 
-def sample(state: MPPIState, cfg: MPPIConfig, key: jax.Array, u_min: jax.Array, u_max: jax.Array) -> jax.Array:
-    """K control sequences (K, H, n) around the mean; sample 0 is the (clipped) mean."""
+def sample(state: MPPIState, cfg: MPPIConfig, key: jax.Array, u_min: jax.Array, u_max: jax.Array,
+           noise_map: jax.Array | None = None) -> jax.Array:
+    """K control sequences (K, H, n) around the mean; sample 0 is the (clipped) mean.
+
+    noise_map: optional (n, m) matrix M: the knot noise is sigma M e with e ~ N(0, I_m) (covariance sigma^2 M M^T)
+    instead of sigma e with e ~ N(0, I_n); None: isotropic, as STORM.
+    """
     n = state.mean.shape[-1]
     B = jnp.asarray(knot_basis(cfg), state.mean.dtype)  # (H, knots)
-    eps_knots = jax.random.normal(key, (cfg.num_samples, cfg.knots, n), state.mean.dtype)
+    m = n if noise_map is None else noise_map.shape[1]
+    eps_knots = jax.random.normal(key, (cfg.num_samples, cfg.knots, m), state.mean.dtype)
+    if noise_map is not None:
+        eps_knots = jnp.einsum("nm,bkm->bkn", noise_map.astype(state.mean.dtype), eps_knots)
     eps = cfg.sigma * jnp.einsum("hk,bkn->bhn", B, eps_knots)  # (K, H, n)
     eps = eps.at[0].set(0.0)
     return jnp.clip(state.mean + eps, u_min, u_max)
@@ -146,12 +154,14 @@ def weights(costs: jax.Array, cfg: MPPIConfig) -> jax.Array:
 
 
 def iterate(state: MPPIState, q0: jax.Array, qd0: jax.Array, cost_fn: Callable, cfg: MPPIConfig,
-            u_min: jax.Array, u_max: jax.Array) -> tuple[MPPIState, jax.Array, object]:
+            u_min: jax.Array, u_max: jax.Array,
+            noise_map: jax.Array | None = None) -> tuple[MPPIState, jax.Array, object]:
     """One or more MPPI iterations from the current state (q0, qd0).
 
     Args:
         cost_fn: Rollout -> (costs (K, H), aux), aux a pytree with leading axis K.
         u_min, u_max: (n,) acceleration bounds of the samples.
+        noise_map: optional (n, m) shaping of the sampling noise (see `sample`).
     Returns:
         (new state, costs of the last iteration (K, H), aux of sample 0 (the mean before its update)).
     """
@@ -161,7 +171,7 @@ def iterate(state: MPPIState, q0: jax.Array, qd0: jax.Array, cost_fn: Callable, 
     def one(carry, _):
         st = carry
         key, sub = jax.random.split(st.key)
-        U = sample(st, cfg, sub, u_min, u_max)  # (K, H, n)
+        U = sample(st, cfg, sub, u_min, u_max, noise_map)  # (K, H, n)
         q, qd = integrate(q0, qd0, U, dt)
         costs, aux = cost_fn(Rollout(q=q, qd=qd, qdd=U, t=t))
         w = weights(costs, cfg)

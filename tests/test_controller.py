@@ -223,3 +223,71 @@ def test_ruckig_adapter_stays_within_franka_limits(panda):
     assert np.all(np.abs(j) <= 0.9 * np.asarray(panda.qddd_max) * tol)
     # it actually moves toward the targets (not a frozen command)
     assert np.abs(q[-1] - q0).max() > 0.05
+
+
+def test_task_noise_map_against_pinocchio(panda, pin_model):
+    """ControllerConfig.task_noise's map [J^+ S, null N]: J maps the first block to S = diag(lin x3, 1 x3) and
+    the null block to zero, with J Pinocchio's tool Jacobian (the damping's share stays under 2 % where the
+    arm is well conditioned)."""
+    import pinocchio as pin
+
+    model, data, frame = pin_model
+    rng = np.random.default_rng(5)
+    lo, hi = np.asarray(panda.q_min), np.asarray(panda.q_max)
+    f = jax.jit(lambda q: C.task_noise_map(panda, q, 0.5, 0.7))
+    n = 0
+    while n < 20:
+        q = rng.uniform(lo, hi)
+        J = pin.computeFrameJacobian(model, data, q, frame, pin.LOCAL_WORLD_ALIGNED)
+        if np.linalg.svd(J, compute_uv=False).min() < 0.2:
+            continue  # near a singularity the damped inverse is meant to fall short
+        M = np.asarray(f(jnp.asarray(q, jnp.float32)), np.float64)
+        assert M.shape == (7, 13)
+        np.testing.assert_allclose(J @ M[:, :6], np.diag([0.5] * 3 + [1.0] * 3), atol=0.02)
+        assert np.abs(J @ M[:, 6:]).max() < 0.02
+        N = M[:, 6:] / 0.7
+        assert np.abs(N @ N - N).max() < 0.02  # a projector
+        n += 1
+
+
+def test_task_noise_descends_where_joint_noise_stalls(panda):
+    """A 12 cm descent along the tool axis from a posture that moves the cup badly along it (the smallest
+    singular value of the tool's linear Jacobian 0.10 m/rad, its direction mostly the axis; from Table III's
+    small cluttered cell): DBPF's MPPI (sigma 0.5, beta 10) with isotropic joint noise drifts sideways and does
+    not arrive in 2 s; with task-space noise (task_noise=0.5) it arrives within 1.2 s and stays near the line.
+    Reference: the target pose and the straight line to it."""
+    q0 = np.array([0.26, -0.14, -1.73, -2.4, -0.15, 2.34, -0.55], np.float32)
+    T0 = tool(panda, q0[None])[0]
+    T_goal = T0.copy()
+    T_goal[:3, 3] += 0.12 * T0[:3, 2]
+    params = C.make_params(panda, "middle", 0.0)
+    res = {}
+    for tn in (None, 0.5):
+        cfg = C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K, sigma=0.5, beta=10.0), task_noise=tn)
+        init, step = C.make_controller(cfg, params)
+
+        def sim(s, q):
+            def tick(c, _):
+                s, q, qd = c
+                obs = C.make_observation(q, qd, T_goal)
+                s, cmd = step(s, obs)
+                return (s, cmd.q, cmd.qd), cmd.q
+            return jax.lax.scan(tick, (s, q, jnp.zeros(7)), None, length=100)[1]
+
+        q = np.asarray(jax.jit(sim)(init(jnp.asarray(q0), jax.random.PRNGKey(0)), jnp.asarray(q0)))
+        p = tool(panda, q)[:, :3, 3]
+        d = p - T0[:3, 3]
+        lateral = np.linalg.norm(d - (d @ T0[:3, 2])[:, None] * T0[:3, 2], axis=1)
+        err = np.linalg.norm(p - T_goal[:3, 3], axis=1)
+        res[tn] = (lateral.max(), err[-1], int(np.argmax(err < 0.01)) if (err < 0.01).any() else None)
+    lat_j, err_j, _ = res[None]
+    lat_t, err_t, arrive_t = res[0.5]
+    assert err_j > 0.015 and lat_j > 0.02, res  # the drift the option removes
+    assert arrive_t is not None and arrive_t <= 60 and err_t < 0.01 and lat_t < 0.025, res
+
+
+@pytest.mark.parametrize("kw, field", [(dict(task_noise=0.0), "task_noise"), (dict(task_noise=-1.0), "task_noise"),
+                                       (dict(task_noise_null=-0.5), "task_noise_null")])
+def test_task_noise_settings_are_checked(kw, field):
+    with pytest.raises(ValueError, match=f"ControllerConfig.{field} must"):
+        C.ControllerConfig(**kw)

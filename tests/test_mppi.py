@@ -80,3 +80,16 @@ def test_mppi_drives_a_double_integrator_to_a_goal():
                                     None, length=200)
     assert float(jnp.linalg.norm(q - goal)) < 0.01
     assert float(jnp.linalg.norm(qd)) < 0.05
+
+
+def test_shaped_noise_has_the_mapped_covariance():
+    """With a noise map M the knot noise is sigma M e, e ~ N(0, I): its covariance is sigma^2 M M^T (NumPy)."""
+    cfg = mppi.MPPIConfig(num_samples=20000, horizon=4, knots=4, sigma=0.5)  # knots == steps: B is I
+    M = np.array([[1.0, 0.5, 0.0, 0.2, 0.0], [0.0, 2.0, -1.0, 0.0, 0.3], [0.4, 0.0, 0.0, 0.0, 1.0]], np.float32)
+    st = mppi.MPPIState(mean=jnp.zeros((4, 3)), key=jax.random.PRNGKey(0))
+    U = np.asarray(mppi.sample(st, cfg, jax.random.PRNGKey(3), -jnp.full(3, 1e3), jnp.full(3, 1e3), jnp.asarray(M)))
+    ref = 0.25 * M @ M.T
+    for h in range(4):
+        cov = np.cov(U[1:, h].T)
+        assert np.abs(cov - ref).max() < 0.05 * np.abs(ref).max(), (h, cov, ref)
+    np.testing.assert_allclose(U[0], 0.0)  # sample 0 stays the mean
