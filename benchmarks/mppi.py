@@ -8,6 +8,8 @@ five cuboids at their predicted pose, and self-collision.
     python benchmarks/mppi.py [--out DIR] [--full]
 
 --full is the GPU scale (K = 500 and batches up to 1,024 episodes); the default is sized for a 2-core CPU.
+--task-noise LIN times the step with ControllerConfig.task_noise = LIN (the sampling noise mapped by the tool
+Jacobian's pseudo-inverse; its extra work is one 6 x 7 Jacobian and a 6 x 6 inverse a tick).
 """
 
 from __future__ import annotations
@@ -28,8 +30,11 @@ from dbpf_jax.costs import CostWeights
 TABLE = (np.array([[0.55, 0.0, -0.05]]), np.array([[0.3, 0.4, 0.05]]))
 
 
+TASK_NOISE = None  # --task-noise
+
+
 def make(panda, K, H=30):
-    cfg = C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K, horizon=H))
+    cfg = C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K, horizon=H), task_noise=TASK_NOISE)
     return C.make_controller(cfg, C.make_params(panda, "middle", 0.0, *TABLE))
 
 
@@ -97,11 +102,15 @@ def main():
     ap.add_argument("--out", type=Path, default=None, help="folder for mppi.json")
     ap.add_argument("--full", action="store_true", help="GPU scale: K=500, batches up to 1024")
     ap.add_argument("--samples", type=int, nargs="*", help="latency only for these K (skips the batch runs)")
+    ap.add_argument("--task-noise", type=float, default=None, metavar="LIN",
+                    help="ControllerConfig.task_noise for every step timed (default: None, isotropic joint noise)")
     args = ap.parse_args()
+    global TASK_NOISE
+    TASK_NOISE = args.task_noise
     panda = robot.load_panda()
     device = str(jax.devices()[0].device_kind if hasattr(jax.devices()[0], "device_kind") else jax.devices()[0])
     res = {"device": device, "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
-           "load_avg_start": os.getloadavg()[0], "latency": [], "throughput": []}
+           "load_avg_start": os.getloadavg()[0], "task_noise": args.task_noise, "latency": [], "throughput": []}
     lat_ks = tuple(args.samples) if args.samples else ((500, 256, 128, 64) if not args.full else (500, 1000))
     for K in lat_ks:
         r = latency(panda, K, ticks=100 if not args.full else 500)
@@ -120,7 +129,8 @@ def main():
           f"on {os.cpu_count()} cores (other processes share the CPU: wall-clock times include their load)")
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "mppi.json").write_text(json.dumps(res, indent=2))
+        name = "mppi.json" if args.task_noise is None else f"mppi_task_noise_{args.task_noise:g}.json"
+        (args.out / name).write_text(json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":
