@@ -43,8 +43,8 @@ class DBPFConfig:
         80 picked, 2 / 19 discordant, exact McNemar p 2e-4, no cell worse (benchmarks/README.md).
         The noise stays isotropic in the joints (controller.task_noise None, STORM's): task-space noise
         (task_noise=0.5) with approach_lateral=50 picked 32 of 32 on Table III's cells 6 and 22 against 26
-        (0 / 6 discordant) and up to 1.5 s sooner, but over four cells 62 against 58 of 64 (2 / 6, exact
-        McNemar p 0.29), under the bar the temperature met; it heads the GPU A/B list (benchmarks/README.md,
+        (0 / 6 discordant) and up to 1.5 s sooner, but over five cells 78 against 73 of 80 (2 / 7, exact
+        McNemar p 0.18), under the bar the temperature met; it heads the GPU A/B list (benchmarks/README.md,
         "The drift is the arm's").
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
