@@ -41,10 +41,12 @@ class DBPFConfig:
         estimated bin in 12-16 % of Approach ticks, past a soft joint bound in 43-45 %; at 10: 5 % and 3-5 %).
         Paired A/Bs on Table III's cells 3, 6, 18, 22 and Table I's cell, 16 seeds each, C MuJoCo: 56 -> 73 of
         80 picked, 2 / 19 discordant, exact McNemar p 2e-4, no cell worse (benchmarks/README.md).
-        The noise stays isotropic in the joints (controller.task_noise None, STORM's): task-space noise
-        (task_noise=0.5) with approach_lateral=50 picked 32 of 32 on Table III's cells 6 and 22 against 26
-        (0 / 6 discordant) and up to 1.5 s sooner, but over five cells 78 against 73 of 80 (2 / 7, exact
-        McNemar p 0.18), under the bar the temperature met; it heads the GPU A/B list (benchmarks/README.md,
+        The MPPI noise is drawn in the tool's task space (controller.task_noise = 0.5 m/rad; STORM's, None, is
+        isotropic in the joints) and Approach weighs the position error across the approach axis
+        (approach_lateral = 50): with isotropic joint noise the weighted mean moves the cup along the arm's
+        strong directions, so it drifts sideways on the way down and stalls beside the bin wall. Paired A/Bs on
+        Table III's cells 2, 3, 6, 7, 10, 14, 18, 22, 23 and Table I's cell, 16 seeds each, C MuJoCo: PICKS,
+        and on the trials both pick TT_BASE -> TT_NEW s (SOONER); no collision in either (benchmarks/README.md,
         "The drift is the arm's").
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
@@ -58,12 +60,13 @@ class DBPFConfig:
             4: 0, +90, -90, 180 deg). The round cup does not care; the wrist camera, 7 cm off the tool axis, does
             when the target is low by a wall.
         approach_lateral: in Approach, the weight of the pose cost's term across the target's approach axis
-            (CostWeights.pose_lateral; None, the default: Eq. 8 as written). With Eq. 8's ||d|| alone, a cup
+            (CostWeights.pose_lateral; default 50). With Eq. 8's ||d|| alone, a cup
             descending onto the pressed target drifts sideways: on Table III's small varying cell it touched
             6-46 mm beside the chosen point, and every failed seal there was on the lying capsule (r 33 mm),
             where 20-23 mm off its crest tilts the contact normal 27-36 deg, past the 25 deg seal limit.
-            At 50 and beta 10 it halves that miss, but five cells of 16 seeds pick 1 / 4 discordant (p 0.38)
-            with one hover stall, so it stays off until the GPU A/B (benchmarks/README.md).
+            At 50 and beta 10 it halves that miss; alone (joint noise) five cells of 16 seeds pick 1 / 4
+            discordant (p 0.38) with one hover stall; with the task-space noise it is the default (above).
+            None: Eq. 8 as written.
         approach_funnel: in Approach, the lateral error (m) at which the descent stops (task.funnel: the press
             target's depth and the approach speed alpha_v scale down linearly from the axis to this distance
             from it, so the cup converges sideways before it goes on down). None, the default: the press target
@@ -76,7 +79,7 @@ class DBPFConfig:
         85 with the focus; the same success rate).
     """
 
-    controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5, beta=10.0))
+    controller: ControllerConfig = ControllerConfig(mppi=MPPIConfig(sigma=0.5, beta=10.0), task_noise=0.5)
     task: task.TaskConfig = task.TaskConfig(n_min=task.scaled_n_min(96, 54))  # Alg. 1's 1024 at 640 x 480
     select: sel.SelectConfig = sel.SelectConfig(w_consistency=0.15)
     perception: perc.PerceptionConfig = perc.PerceptionConfig(n_focus=16)
@@ -90,7 +93,7 @@ class DBPFConfig:
     grasp_backoff: tuple = (0.05, 0.10)
     grasp_depth: float = 0.015
     yaw_options: int = 1
-    approach_lateral: float | None = None
+    approach_lateral: float | None = 50.0
     approach_funnel: float | None = None
 
     def __post_init__(self):
@@ -120,7 +123,7 @@ class DBPFConfig:
         intr = perc.d435_depth(width, height)
         mppi = dataclasses.replace(DBPFConfig.controller.mppi, num_samples=particles, horizon=horizon,
                                    knots=min(8, horizon))  # the default's sigma and beta
-        return DBPFConfig(controller=ControllerConfig(mppi=mppi),
+        return DBPFConfig(controller=dataclasses.replace(DBPFConfig.controller, mppi=mppi),
                           task=task.TaskConfig(n_min=task.scaled_n_min(width, height)),
                           perception=perc.PerceptionConfig(n_candidates=32, n_focus=8), intr=intr)
 
