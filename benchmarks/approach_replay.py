@@ -13,7 +13,10 @@ point along its axis (press depth short of the press target), the lateral error 
 approach line.
 
     python benchmarks/approach_replay.py --record RECORD.npz --config table3 --cell 6 \
-        --variant base --variant controller.task_noise=0.5 --out benchmarks/results/cpu
+        --variant base --variant controller.task_noise=None,approach_lateral=None --out benchmarks/results/cpu
+
+(The committed approach_replay_table3_cell6_cpu.json predates the default's change: its "base" is
+controller.task_noise=None,approach_lateral=None at today's default.)
 
 Writes approach_replay_<config>_cell<N>_cpu.json: per variant and trial the arrival time, the largest lateral
 error before it, the lateral error at it, the median pose error in Track and the arm's velocity transmission
@@ -61,12 +64,13 @@ def replay(ep, agent_cfg, z: dict, i: int, extra: float, key: int = 0) -> dict:
     jac = jax.jit(lambda q: robot.jacobian(panda, q)[:3])
     rows, trans = [], None
     last = len(mode) - 6
+    pose = np.asarray(fk(q))  # the tool's pose at the current joints: one FK a tick, carried to the next
     for t in range(s, a0 + int(round(extra / dt))):
         rec = min(t, a_end - 1)  # after the recorded Approach: its last target, carried by the bin
         approach = t >= a0
         p = z["tgt_pos"][rec, i] + (b[min(t, len(b) - 1)] - b[rec])
         n = z["tgt_z"][rec, i].astype(np.float64)
-        x = np.asarray(fk(q))[:3, 0]
+        x = pose[:3, 0]
         x = x - (x @ n) * n
         x /= np.linalg.norm(x)
         T = np.eye(4)
@@ -83,7 +87,8 @@ def replay(ep, agent_cfg, z: dict, i: int, extra: float, key: int = 0) -> dict:
             trans = transmission(np.asarray(jac(q), np.float64), n)
         st, cmd = step(st, obs)
         q, qd = cmd.q, cmd.qd
-        d = np.asarray(fk(q))[:3, 3] - p
+        pose = np.asarray(fk(q))
+        d = pose[:3, 3] - p
         a = d @ n
         rows.append((approach, np.linalg.norm(d - a * n), a, np.linalg.norm(d)))
     r = np.array(rows, float)
