@@ -45,9 +45,10 @@ class DBPFConfig:
         isotropic in the joints) and Approach weighs the position error across the approach axis
         (approach_lateral = 50): with isotropic joint noise the weighted mean moves the cup along the arm's
         strong directions, so it drifts sideways on the way down and stalls beside the bin wall. Paired A/Bs on
-        Table III's cells 2, 3, 6, 7, 10, 14, 18, 22, 23 and Table I's cell, 16 seeds each, C MuJoCo: PICKS,
-        and on the trials both pick TT_BASE -> TT_NEW s (SOONER); no collision in either (benchmarks/README.md,
-        "The drift is the arm's").
+        Table III's cells 2, 3, 6, 7, 10, 14, 18, 22, 23 and Table I's cell, 16 seeds each, C MuJoCo: 150 ->
+        155 of 160 picked (4 / 9 discordant, exact McNemar p 0.27), and on the 133 trials both picked 5.31 ->
+        4.01 s (sooner in 112, sign test p 3e-16, in every cell); no collision in either (benchmarks/README.md,
+        "Task-space noise and the lateral weight are the default").
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
         grasp_clearance: candidates whose wrist (link 7, flange, tool and camera spheres: rigid with the tool
