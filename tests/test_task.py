@@ -156,6 +156,21 @@ def test_dbpf_config_bad_values_name_the_field(field, value):
         DBPFConfig(**{field: value})
 
 
+def test_fast_preset_keeps_the_default_motion_settings_but_the_sizes():
+    """DBPFConfig.fast() shrinks MPPI's samples and horizon only: the noise scale, temperature and task-space
+    noise stay the default's (a preset built from a bare ControllerConfig dropped the task noise)."""
+    import dataclasses
+
+    from dbpf_jax.agent import DBPFConfig
+
+    full, fast = DBPFConfig(), DBPFConfig.fast(particles=64, horizon=12)
+    assert (fast.controller.mppi.num_samples, fast.controller.mppi.horizon) == (64, 12)
+    sized = dict(num_samples=64, horizon=12, knots=min(8, 12))
+    assert fast.controller == dataclasses.replace(full.controller, mppi=dataclasses.replace(full.controller.mppi,
+                                                                                             **sized))
+    assert fast.approach_lateral == full.approach_lateral
+
+
 @pytest.mark.parametrize("lateral, want_g", [(0.0, 1.0), (0.005, 0.75), (0.01, 0.5), (0.02, 0.0), (0.05, 0.0)])
 def test_funnel_holds_the_depth_until_the_cup_is_back_near_the_axis(lateral, want_g):
     """A tilted press target; the tool 120 mm short of it along its axis and `lateral` beside it, width 20 mm:
