@@ -31,8 +31,9 @@ class ControllerConfig:
         max_acc: bound of the sampled joint accelerations (rad/s^2), also capped at 95 % of the Franka limits.
         brake: fraction of the Franka acceleration limit assumed when braking before a position limit.
         task_noise: None (this class's default): the joint accelerations are sampled with isotropic noise, as
-            STORM (DBPFConfig's controller sets 0.5). A number `lin` (m/rad): the noise is drawn in the tool's task space at the current joints instead and
-            mapped by the damped pseudo-inverse of the tool Jacobian J (6 x 7), plus noise in J's null space:
+            STORM (DBPFConfig's controller sets 0.5). A number `lin` (m/rad): the noise is drawn in the tool's
+            task space at the current joints instead and mapped by the damped pseudo-inverse of the tool Jacobian
+            J (6 x 7), plus noise in J's null space:
             eps_q = sigma (J^+ diag(lin, lin, lin, 1, 1, 1) e_6 + task_noise_null (I - J^+ J) e_7), e ~ N(0, I).
             Isotropic joint noise moves the cup mostly along the arm's strong directions (the large eigenvectors
             of J J^T), so the weighted mean drifts along them wherever the cost is flat across the target
