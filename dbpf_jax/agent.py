@@ -45,9 +45,9 @@ class DBPFConfig:
         isotropic in the joints) and Approach weighs the position error across the approach axis
         (approach_lateral = 50): with isotropic joint noise the weighted mean moves the cup along the arm's
         strong directions, so it drifts sideways on the way down and stalls beside the bin wall. Paired A/Bs on
-        Table III's cells 2, 3, 6, 7, 10, 14, 18, 22, 23 and Table I's cell, 16 seeds each, C MuJoCo: 150 ->
-        155 of 160 picked (4 / 9 discordant, exact McNemar p 0.27), and on the 133 trials both picked 5.31 ->
-        4.01 s (sooner in 112, sign test p 3e-16, in every cell); no collision in either (benchmarks/README.md,
+        Table III's cells 2, 3, 6, 7, 10, 14, 18, 19, 22, 23 and Table I's cell, 16 seeds each, C MuJoCo: 166
+        -> 171 of 176 picked (4 / 9 discordant, exact McNemar p 0.27), and on the 149 trials both picked 5.30
+        -> 4.13 s (sooner in 122, sign test p 1e-15, in every cell); no collision in either (benchmarks/README.md,
         "Task-space noise and the lateral weight are the default").
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
