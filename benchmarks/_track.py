@@ -48,6 +48,19 @@ def variant_tag(variant: str) -> str:
     return "" if variant == "base" else "_" + "".join(ch if ch.isalnum() else "_" for ch in variant)
 
 
+def write_json(folder, name: str, result: dict):
+    """Write `result` as folder/name (indent 1, the folder made if need be), say where; return the path."""
+    import json
+    from pathlib import Path
+
+    dest = Path(folder)
+    dest.mkdir(parents=True, exist_ok=True)
+    path = dest / name
+    path.write_text(json.dumps(result, indent=1))
+    print("wrote", path)
+    return path
+
+
 def episodes(a, variant: str = "base"):
     """(sweep config, cell, trial indices, loop.Episodes on C MuJoCo at the full preset with `variant`)."""
     from dbpf_jax import loop

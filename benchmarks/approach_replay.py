@@ -156,11 +156,7 @@ def main(argv=None) -> int:
         rows = [replay(ep, lc.agent, z, i, a.extra) for i in range(z["mode"].shape[1]) if (z["mode"][:, i] == 4).any()]
         out["variants"][spec] = dict(summary=summary(rows), run_s=round(time.perf_counter() - t0, 1), trials=rows)
         print(spec, json.dumps(out["variants"][spec]["summary"]), flush=True)
-    dest = Path(a.out)
-    dest.mkdir(parents=True, exist_ok=True)
-    path = dest / f"approach_replay_{a.config}_cell{a.cell}_cpu.json"
-    path.write_text(json.dumps(out, indent=1))
-    print("wrote", path)
+    _track.write_json(a.out, f"approach_replay_{a.config}_cell{a.cell}_cpu.json", out)
     return 0
 
 

@@ -13,7 +13,6 @@ decision with its reason by Alg. 1's order of tests: too few points (N_pcl <= N_
 import argparse
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -85,11 +84,7 @@ def main(argv=None) -> int:
                               surpass_why={w: sum(r["surpass_why"][w] for r in rows) for w in ("points", "shift",
                                                                                                   "tam")},
                               retries=sum(r["n_retry"] for r in rows))), flush=True)
-    dest = Path(a.out)
-    dest.mkdir(parents=True, exist_ok=True)
-    path = dest / f"task_trace_{a.config}{_track.variant_tag(a.variant)}_cpu.json"
-    path.write_text(json.dumps(out, indent=1))
-    print("wrote", path)
+    _track.write_json(a.out, f"task_trace_{a.config}{_track.variant_tag(a.variant)}_cpu.json", out)
     return 0
 
 
