@@ -8,13 +8,19 @@ five cuboids at their predicted pose, and self-collision.
     python benchmarks/mppi.py [--out DIR] [--full]
 
 --full is the GPU scale (K = 500 and batches up to 1,024 episodes); the default is sized for a 2-core CPU.
---task-noise LIN times the step with ControllerConfig.task_noise = LIN (the sampling noise mapped by the tool
-Jacobian's pseudo-inverse; its extra work is one 6 x 7 Jacobian and a 6 x 6 inverse a tick).
+--config dbpf (the default) times the step DBPF runs: DBPFConfig.controller's settings (sigma, beta, task-space
+noise) with K and H set, and the Approach phase's weights (CostWeights.pose_lateral = DBPFConfig.approach_lateral
+times the task model's pose weight, 1 here; agent.py traces the term in every phase, 0 outside the Approach).
+--config storm times a bare ControllerConfig (STORM's sigma and beta, isotropic joint noise, no lateral term),
+the configuration of the rows before 2026-12-18; --task-noise LIN adds ControllerConfig.task_noise = LIN to it
+(the sampling noise mapped by the tool Jacobian's pseudo-inverse; its extra work is one 6 x 7 Jacobian and a
+6 x 6 inverse a tick).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -25,17 +31,33 @@ import jax.numpy as jnp
 import numpy as np
 
 from dbpf_jax import controller as C, mppi, robot
+from dbpf_jax.agent import DBPFConfig
 from dbpf_jax.costs import CostWeights
 
 TABLE = (np.array([[0.55, 0.0, -0.05]]), np.array([[0.3, 0.4, 0.05]]))
 
 
-TASK_NOISE = None  # --task-noise
+CONFIG = "dbpf"  # --config
+TASK_NOISE = None  # --task-noise (with --config storm)
+
+
+def controller_config(K, H=30) -> C.ControllerConfig:
+    if CONFIG == "dbpf":
+        base = DBPFConfig.controller
+        return dataclasses.replace(base, mppi=dataclasses.replace(base.mppi, num_samples=K, horizon=H))
+    return C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K, horizon=H), task_noise=TASK_NOISE)
+
+
+def weights() -> CostWeights:
+    """The cost weights of the step timed; with --config dbpf those of the Approach (agent.py sets the same)."""
+    w = CostWeights.default()
+    if CONFIG == "dbpf" and DBPFConfig.approach_lateral is not None:
+        w = w.replace(pose_lateral=jnp.float32(DBPFConfig.approach_lateral))  # times w_pose = 1
+    return w
 
 
 def make(panda, K, H=30):
-    cfg = C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K, horizon=H), task_noise=TASK_NOISE)
-    return C.make_controller(cfg, C.make_params(panda, "middle", 0.0, *TABLE))
+    return C.make_controller(controller_config(K, H), C.make_params(panda, "middle", 0.0, *TABLE))
 
 
 def target_pose(panda, q0, t):
@@ -49,7 +71,7 @@ def latency(panda, K, ticks, H=30):
     step = jax.jit(step)
     q = np.asarray(robot.Q_HOME, np.float32) + np.array([-0.4, 0, 0, 0, 0, 0, 0], np.float32)
     qd = np.zeros(7, np.float32)
-    w = CostWeights.default()
+    w = weights()
     s = init(q, jax.random.PRNGKey(0))
     q_start = q.copy()
     obs = lambda k: C.make_observation(q, qd, target_pose(panda, q_start, 0.02 * k), v_bin=(0.0, 0.1, 0.0),  # noqa
@@ -79,7 +101,7 @@ def throughput(panda, K, batch, reps, H=30):
     rng = np.random.default_rng(0)
     q = jnp.asarray(q0 + rng.normal(0, 0.1, (batch, 7)).astype(np.float32))
     T = jnp.asarray(np.stack([target_pose(panda, q0, 0.0)] * batch), jnp.float32)
-    w = jax.tree.map(lambda a: jnp.broadcast_to(a, (batch,)), CostWeights.default())
+    w = jax.tree.map(lambda a: jnp.broadcast_to(a, (batch,)), weights())
     obs = C.Observation(q=q, qd=jnp.zeros((batch, 7)), T_target=T, v_bin=jnp.tile(jnp.array([0.0, 0.1, 0.0]),
                         (batch, 1)), bin_pose=jnp.tile(jnp.array([0.5, 0.05, 0.0]), (batch, 1)), weights=w,
                         alpha_v=jnp.zeros(batch))
@@ -102,15 +124,21 @@ def main():
     ap.add_argument("--out", type=Path, default=None, help="folder for mppi.json")
     ap.add_argument("--full", action="store_true", help="GPU scale: K=500, batches up to 1024")
     ap.add_argument("--samples", type=int, nargs="*", help="latency only for these K (skips the batch runs)")
+    ap.add_argument("--config", choices=("dbpf", "storm"), default="dbpf",
+                    help="dbpf: DBPFConfig's controller and Approach weights; storm: a bare ControllerConfig")
     ap.add_argument("--task-noise", type=float, default=None, metavar="LIN",
-                    help="ControllerConfig.task_noise for every step timed (default: None, isotropic joint noise)")
+                    help="with --config storm: ControllerConfig.task_noise (default None, isotropic joint noise)")
     args = ap.parse_args()
-    global TASK_NOISE
-    TASK_NOISE = args.task_noise
+    if args.task_noise is not None and args.config != "storm":
+        ap.error("--task-noise: only with --config storm (--config dbpf takes DBPFConfig.controller.task_noise)")
+    global CONFIG, TASK_NOISE
+    CONFIG, TASK_NOISE = args.config, args.task_noise
     panda = robot.load_panda()
     device = str(jax.devices()[0].device_kind if hasattr(jax.devices()[0], "device_kind") else jax.devices()[0])
     res = {"device": device, "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
-           "load_avg_start": os.getloadavg()[0], "task_noise": args.task_noise, "latency": [], "throughput": []}
+           "load_avg_start": os.getloadavg()[0], "config": args.config,
+           "controller": repr(controller_config(500)), "lateral": weights().pose_lateral is not None,
+           "task_noise": controller_config(500).task_noise, "latency": [], "throughput": []}
     lat_ks = tuple(args.samples) if args.samples else ((500, 256, 128, 64) if not args.full else (500, 1000))
     for K in lat_ks:
         r = latency(panda, K, ticks=100 if not args.full else 500)
@@ -129,7 +157,8 @@ def main():
           f"on {os.cpu_count()} cores (other processes share the CPU: wall-clock times include their load)")
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        name = "mppi.json" if args.task_noise is None else f"mppi_task_noise_{args.task_noise:g}.json"
+        name = ("mppi_dbpf.json" if args.config == "dbpf" else "mppi.json" if args.task_noise is None
+                else f"mppi_task_noise_{args.task_noise:g}.json")
         (args.out / name).write_text(json.dumps(res, indent=2))
 
 
