@@ -20,7 +20,6 @@ the configuration of the rows before 2026-12-18; --task-noise LIN adds Controlle
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import time
@@ -43,8 +42,7 @@ TASK_NOISE = None  # --task-noise (with --config storm)
 
 def controller_config(K, H=30) -> C.ControllerConfig:
     if CONFIG == "dbpf":
-        base = DBPFConfig.controller
-        return dataclasses.replace(base, mppi=dataclasses.replace(base.mppi, num_samples=K, horizon=H))
+        return DBPFConfig.controller_sized(K, H)
     return C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K, horizon=H), task_noise=TASK_NOISE)
 
 

@@ -119,12 +119,18 @@ class DBPFConfig:
             raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
 
     @staticmethod
+    def controller_sized(num_samples: int, horizon: int = 30) -> ControllerConfig:
+        """DBPF's controller settings (the default's sigma, beta and task-space noise) with K and H set; the noise
+        knots are min(8, horizon). For code that runs DBPF's MPPI step on its own (benchmarks, a robot loop)."""
+        mppi = dataclasses.replace(DBPFConfig.controller.mppi, num_samples=num_samples, horizon=horizon,
+                                   knots=min(DBPFConfig.controller.mppi.knots, horizon))
+        return dataclasses.replace(DBPFConfig.controller, mppi=mppi)
+
+    @staticmethod
     def fast(width: int = 64, height: int = 36, particles: int = 128, horizon: int = 20) -> "DBPFConfig":
         """A small preset for CPU tests and demos: low camera resolution and few MPPI samples."""
         intr = perc.d435_depth(width, height)
-        mppi = dataclasses.replace(DBPFConfig.controller.mppi, num_samples=particles, horizon=horizon,
-                                   knots=min(8, horizon))  # the default's sigma and beta
-        return DBPFConfig(controller=dataclasses.replace(DBPFConfig.controller, mppi=mppi),
+        return DBPFConfig(controller=DBPFConfig.controller_sized(particles, horizon),
                           task=task.TaskConfig(n_min=task.scaled_n_min(width, height)),
                           perception=perc.PerceptionConfig(n_candidates=32, n_focus=8), intr=intr)
 

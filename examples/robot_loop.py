@@ -9,7 +9,11 @@ commands that the servos track; the tracking error is measured on the simulated 
 The target tool pose moves at 10 cm/s; the report gives the latency of the jitted step (p50, p99; compile
 time apart) and the tracking error of the simulated arm.
 
-    python examples/robot_loop.py [--seconds 6] [--samples 128] [--out DIR]
+    python examples/robot_loop.py [--seconds 6] [--samples 128] [--config dbpf|storm] [--seed 0] [--out DIR]
+
+--config dbpf (the default) runs DBPF's controller settings (DBPFConfig.controller_sized: its sigma, beta and
+task-space noise) with K = --samples; --config storm a bare ControllerConfig (STORM's sigma and beta, isotropic
+joint noise), the configuration of the figures before 2026-12-18.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import mujoco
 import numpy as np
 
 from dbpf_jax import controller as C, mppi, robot
+from dbpf_jax.agent import DBPFConfig
 from dbpf_jax.costs import CostWeights
 from dbpf_jax.realtime import JointInterpolator
 
@@ -65,11 +70,15 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=6.0, help="length of the run (s)")
     ap.add_argument("--samples", type=int, default=128, help="MPPI samples K (the config's num_samples)")
-    ap.add_argument("--out", type=Path, default=None, help="folder for robot_loop.json")
+    ap.add_argument("--config", choices=("dbpf", "storm"), default="dbpf",
+                    help="dbpf: DBPFConfig's controller settings; storm: a bare ControllerConfig")
+    ap.add_argument("--seed", type=int, default=0, help="the MPPI noise's PRNG key")
+    ap.add_argument("--out", type=Path, default=None, help="folder for robot_loop_<config>.json")
     args = ap.parse_args()
 
     panda = robot.load_panda()
-    cfg = C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=args.samples))
+    cfg = (DBPFConfig.controller_sized(args.samples) if args.config == "dbpf"
+           else C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=args.samples)))
     init, step = C.make_controller(cfg, C.make_params(panda, "middle", 0.0))
     step = jax.jit(step)
 
@@ -85,7 +94,7 @@ def main():
     v = np.array([0.0, 0.1, 0.0])  # the target moves at 10 cm/s
     weights = CostWeights.default()
 
-    state = init(jnp.asarray(q0, jnp.float32), jax.random.PRNGKey(0))
+    state = init(jnp.asarray(q0, jnp.float32), jax.random.PRNGKey(args.seed))
     obs = C.make_observation(q0, np.zeros(7), T0, v_bin=v, weights=weights)
     t0 = time.perf_counter()
     jax.block_until_ready(step(state, obs))
@@ -117,7 +126,8 @@ def main():
     lat_ms = np.array(lat) * 1e3
     steady = np.array(err[n_ticks // 2:])
     report = {
-        "device": str(jax.devices()[0]), "samples": args.samples, "horizon": cfg.mppi.horizon,
+        "device": str(jax.devices()[0]), "config": args.config, "controller": repr(cfg),
+        "samples": args.samples, "seed": args.seed,
         "compile_s": compile_s, "step_p50_ms": float(np.percentile(lat_ms, 50)),
         "step_p99_ms": float(np.percentile(lat_ms, 99)), "step_max_ms": float(lat_ms.max()),
         "ticks": n_ticks, "over_20ms": int(np.sum(lat_ms > 20.0)),
@@ -125,14 +135,14 @@ def main():
         "safe_stops": stops, "ruckig_errors": interp.errors,
     }
     print(f"robot loop: {n_ticks} ticks at 50 Hz, MuJoCo at 1 kHz, K={args.samples}, H={cfg.mppi.horizon}, "
-          f"{report['device']}")
+          f"--config {args.config}, {report['device']}")
     print(f"  jitted step: p50 {report['step_p50_ms']:.2f} ms, p99 {report['step_p99_ms']:.2f} ms, "
           f"max {report['step_max_ms']:.2f} ms, {report['over_20ms']} ticks over 20 ms (compile {compile_s:.1f} s)")
     print(f"  tool vs target moving at 10 cm/s (last half): mean {report['steady_error_mean_mm']:.1f} mm, "
           f"max {report['steady_error_max_mm']:.1f} mm; safe stops {stops}, Ruckig errors {interp.errors}")
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "robot_loop.json").write_text(json.dumps(report, indent=2))
+        (args.out / f"robot_loop_{args.config}.json").write_text(json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":

@@ -169,6 +169,8 @@ def test_fast_preset_keeps_the_default_motion_settings_but_the_sizes():
     assert fast.controller == dataclasses.replace(full.controller, mppi=dataclasses.replace(full.controller.mppi,
                                                                                              **sized))
     assert fast.approach_lateral == full.approach_lateral
+    assert DBPFConfig.controller_sized(64, 12) == fast.controller
+    assert DBPFConfig.controller_sized(500, 30) == full.controller  # the default's own sizes give it back
 
 
 @pytest.mark.parametrize("lateral, want_g", [(0.0, 1.0), (0.005, 0.75), (0.01, 0.5), (0.02, 0.0), (0.05, 0.0)])
