@@ -127,7 +127,7 @@ def main():
     steady = np.array(err[n_ticks // 2:])
     report = {
         "device": str(jax.devices()[0]), "config": args.config, "controller": repr(cfg),
-        "samples": args.samples, "seed": args.seed,
+        "samples": args.samples, "seed": args.seed, "horizon": cfg.mppi.horizon,
         "compile_s": compile_s, "step_p50_ms": float(np.percentile(lat_ms, 50)),
         "step_p99_ms": float(np.percentile(lat_ms, 99)), "step_max_ms": float(lat_ms.max()),
         "ticks": n_ticks, "over_20ms": int(np.sum(lat_ms > 20.0)),
