@@ -13,6 +13,12 @@ compile) is reported apart from run_s; on the CPU the controller compiles on its
 results database, e.g. a GPU run of an older commit, into `vs_db`; with `--merge` it pairs files already run:
 
     python benchmarks/agent_ab.py --merge new.json --against benchmarks/results/gpu/old.sqlite --out paired.json
+
+`--pool` pools the paired trials of several files (of several cells), variant REF against NEW in each (indices,
+default 0:1): picks, discordant pairs and McNemar p, and over the trials both picked the mean total times and an
+exact sign test of which picked sooner, per file and pooled, as a Markdown table:
+
+    python benchmarks/agent_ab.py --pool a.json b.json:0:2 [--out pooled.json]
 """
 import argparse
 import ast
@@ -124,6 +130,58 @@ def merge(paths: list[str], out: str, against: str | None = None) -> Path:
     return dest
 
 
+def pool(specs: list[str]) -> dict:
+    """Paired trials of several A/B files pooled: each spec is FILE or FILE:REF:NEW (variant indices, default 0:1;
+    NEW is compared against REF trial by trial). Picks, discordant pairs and their exact McNemar p; over the trials
+    both picked, the mean total time of each and how many NEW picked sooner, with an exact two-sided sign test."""
+    rows, ref_ok, new_ok, tt = [], [], [], []
+    for spec in specs:
+        path, *ix = spec.split(":")
+        if len(ix) not in (0, 2) or not all(i.isdigit() for i in ix):
+            raise SystemExit(f"--pool: {spec!r}: allowed FILE or FILE:REF:NEW with variant indices")
+        r = json.loads(Path(path).read_text())
+        i, j = (int(x) for x in ix) if ix else (0, 1)
+        if max(i, j) >= len(r["variants"]):
+            raise SystemExit(f"--pool: {path} has {len(r['variants'])} variants; got indices {i}, {j}")
+        a, b = r["variants"][i], r["variants"][j]
+        if len(a["outcomes"]) != len(b["outcomes"]):
+            raise SystemExit(f"--pool: {path}: variants {i} and {j} ran different numbers of trials")
+        both = [(x, y) for x, y in zip(a.get("total_times") or [], b.get("total_times") or [])
+                if x is not None and y is not None]
+        rows.append(dict(file=path, cell=r["cell"], ref=a["variant"], new=b["variant"], trials=len(a["outcomes"]),
+                         ref_picked=sum(a["outcomes"]), new_picked=sum(b["outcomes"]),
+                         **versus(a["outcomes"], b["outcomes"]), **_tt(both)))
+        ref_ok += a["outcomes"]
+        new_ok += b["outcomes"]
+        tt += both
+    total = dict(trials=len(ref_ok), ref_picked=sum(ref_ok), new_picked=sum(new_ok), **versus(ref_ok, new_ok),
+                 **_tt(tt))
+    return dict(cells=rows, pooled=total)
+
+
+def _tt(both: list[tuple[float, float]]) -> dict:
+    """Total times of the trials both variants picked: means, how many the second was sooner in, sign test p."""
+    if not both:
+        return dict(both_picked=0)
+    sooner = sum(y < x for x, y in both)
+    later = sum(y > x for x, y in both)
+    return dict(both_picked=len(both), tt_ref=float(np.mean([x for x, _ in both])),
+                tt_new=float(np.mean([y for _, y in both])), sooner=sooner, later=later,
+                sign_p=mcnemar_p(sooner, later))  # the exact two-sided binomial test on the non-tied pairs
+
+
+def _pool_markdown(res: dict) -> str:
+    lines = ["| cell | ref picked | new picked (ref only / new only) | McNemar p | TT ref -> new (s), both picked "
+             "| sooner | sign p |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in res["cells"] + [dict(res["pooled"], cell="**pooled**")]:
+        tt = (f"{r['tt_ref']:.2f} -> {r['tt_new']:.2f} ({r['both_picked']})" if r.get("both_picked") else "-")
+        so = f"{r['sooner']} of {r['both_picked']}" if r.get("both_picked") else "-"
+        sp = f"{r['sign_p']:.2g}" if r.get("both_picked") else "-"
+        lines.append(f"| {r['cell']} | {r['ref_picked']} / {r['trials']} | {r['new_picked']} ({r['first_only']} / "
+                     f"{r['this_only']}) | {r['mcnemar_p']:.2g} | {tt} | {so} | {sp} |")
+    return "\n".join(lines)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="table1", help="sweep config (built-in name or TOML path)")
@@ -141,7 +199,17 @@ def main():
                     help="run nothing: join these A/B files of the same cell and trials into --out")
     ap.add_argument("--against", metavar="DB",
                     help="pair every variant with the same trials of this sweep results database (vs_db)")
+    ap.add_argument("--pool", nargs="+", metavar="FILE[:REF:NEW]",
+                    help="run nothing: pool the paired trials of these A/B files (variant REF against NEW, default "
+                         "0:1) and print the table; with --out FILE.json also write it there")
     a = ap.parse_args()
+    if a.pool:
+        res = pool(a.pool)
+        print(_pool_markdown(res))
+        if a.out.endswith(".json"):
+            Path(a.out).write_text(json.dumps(res, indent=1))
+            print("wrote", a.out)
+        return
     if a.merge:
         dest = merge(a.merge, a.out, a.against)
         print("wrote", dest)

@@ -76,3 +76,28 @@ def test_against_refuses_missing_trials_and_other_seeds(tmp_path):
         agent_ab.db_outcomes(other, cfg, cell, "dbpf", 0, 6)
     with pytest.raises(SystemExit, match="allowed an existing"):
         agent_ab.db_outcomes(str(tmp_path / "none.sqlite"), cfg, cell, "dbpf", 0, 6)
+
+
+def test_pool_pairs_trials_across_files_and_counts_by_hand(tmp_path):
+    """Two cells pooled (the second with its variants 0 and 2): picks, discordant pairs, the total times of the
+    trials both picked, and the sign test, each against a hand count."""
+    def write(name, variants):
+        vs = [dict(variant=n, outcomes=[t is not None for t in tt], total_times=tt) for n, tt in variants]
+        (tmp_path / name).write_text(json.dumps(HEAD | dict(variants=vs)))
+        return str(tmp_path / name)
+
+    a = write("a.json", [("old", [5.0, 6.0, None, 4.0]), ("new", [4.0, 5.0, 3.0, None])])
+    b = write("b.json", [("old", [7.0, None, 5.0]), ("other", [1.0, 1.0, 1.0]), ("new", [6.0, 2.0, 5.0])])
+    res = agent_ab.pool([a, b + ":0:2"])
+    c0, c1, tot = res["cells"][0], res["cells"][1], res["pooled"]
+    assert (c0["ref_picked"], c0["new_picked"], c0["first_only"], c0["this_only"]) == (3, 3, 1, 1)
+    assert c0["both_picked"] == 2 and c0["tt_ref"] == pytest.approx(5.5) and c0["tt_new"] == pytest.approx(4.5)
+    assert (c1["ref"], c1["new"], c1["both_picked"], c1["sooner"], c1["later"]) == ("old", "new", 2, 1, 0)
+    # pooled: 7 trials; old picked 5, new 6; old only trial a3, new only a2 and b1; both picked a0, a1, b0, b2
+    assert (tot["trials"], tot["ref_picked"], tot["new_picked"], tot["first_only"], tot["this_only"]) == (7, 5, 6, 1, 2)
+    assert tot["both_picked"] == 4 and (tot["sooner"], tot["later"]) == (3, 0)  # b2 is a tie
+    assert tot["tt_ref"] == pytest.approx((5 + 6 + 7 + 5) / 4) and tot["tt_new"] == pytest.approx((4 + 5 + 6 + 5) / 4)
+    assert tot["sign_p"] == pytest.approx(2 * 0.5**3)
+    assert "**pooled**" in agent_ab._pool_markdown(res)
+    with pytest.raises(SystemExit, match="variant indices"):
+        agent_ab.pool([b + ":0"])
