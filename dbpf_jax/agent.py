@@ -45,10 +45,11 @@ class DBPFConfig:
         isotropic in the joints) and Approach weighs the position error across the approach axis
         (approach_lateral = 50): with isotropic joint noise the weighted mean moves the cup along the arm's
         strong directions, so it drifts sideways on the way down and stalls beside the bin wall. Paired A/Bs on
-        Table III's cells 2, 3, 6, 7, 10, 14, 18, 19, 22, 23 and Table I's cell, 16 seeds each, C MuJoCo: 166
-        -> 171 of 176 picked (4 / 9 discordant, exact McNemar p 0.27), and on the 149 trials both picked 5.30
-        -> 4.13 s (sooner in 122, sign test p 1e-15, in every cell); no collision in either (benchmarks/README.md,
-        "Task-space noise and the lateral weight are the default").
+        Table III's cells 2, 3, 5, 6, 7, 10, 11, 14, 15, 17, 18, 19, 21, 22, 23 and Table I's cell, 16 seeds
+        each, C MuJoCo: 243 -> 250 of 256 picked (5 / 12 discordant, exact McNemar p 0.14), and on the 225
+        trials both picked with a time (cell 6 kept none) 5.32 -> 4.22 s (sooner in 177, later in 46, sign test
+        p 3e-19; least on the large bin); no collision in either (benchmarks/README.md, "Task-space noise and the
+        lateral weight are the default").
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
         grasp_clearance: candidates whose wrist (link 7, flange, tool and camera spheres: rigid with the tool
