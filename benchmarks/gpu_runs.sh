@@ -7,7 +7,8 @@
 #   table1    Table I (5 methods), 100 trials a cell, MJX, full preset
 #   table2    Table II's DBPF rows, 100 trials a cell (the baselines run on the C MuJoCo back end)
 #   table3    Table III, 100 trials a cell
-#   bench     benchmarks/closed_loop.py --full, env_throughput.py at 4096 / 8192 episodes, mppi.py --full (dbpf, storm)
+#   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes
+#   mppi      benchmarks/mppi.py --full at DBPF's controller settings and at STORM's (--config storm)
 #   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes
 #   stability benchmarks/mjx_stability.py: physics-only blow-ups under physics variants, float32 and float64
 #   ab        benchmarks/agent_ab.py: paired A/B of controller settings on Table I's cell (AB_ARGS: the variants;
@@ -116,7 +117,8 @@ for stage in "$@"; do
         ${SWEEP_ARGS:-} ;;
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
-      python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20
+      python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
+    mppi)  # no MJX, no Warp: a call with .whl .gpu .gl only
       python3 benchmarks/mppi.py --full --out "$OUT" 2>&1 | tail -12  # DBPF's controller settings: mppi_dbpf.json
       python3 benchmarks/mppi.py --full --config storm --out "$OUT" 2>&1 | tail -12 ;;  # the earlier rows': mppi.json
     ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call). AB_VARIANTS="v1;v2;..."
