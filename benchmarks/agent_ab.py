@@ -135,6 +135,9 @@ def pool(specs: list[str]) -> dict:
     NEW is compared against REF trial by trial). Picks, discordant pairs and their exact McNemar p; over the trials
     both picked, the mean total time of each and how many NEW picked sooner, with an exact two-sided sign test."""
     rows, ref_ok, new_ok, tt = [], [], [], []
+    paths = [Path(spec.split(":")[0]).resolve() for spec in specs]
+    if len(set(paths)) < len(paths):
+        raise SystemExit("--pool: a file is named twice; allowed each file once (its trials would count twice)")
     for spec in specs:
         path, *ix = spec.split(":")
         if len(ix) not in (0, 2) or not all(i.isdigit() for i in ix):

@@ -101,3 +101,5 @@ def test_pool_pairs_trials_across_files_and_counts_by_hand(tmp_path):
     assert "**pooled**" in agent_ab._pool_markdown(res)
     with pytest.raises(SystemExit, match="variant indices"):
         agent_ab.pool([b + ":0"])
+    with pytest.raises(SystemExit, match="named twice"):
+        agent_ab.pool([a, b, a + ":0:1"])
