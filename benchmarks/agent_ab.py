@@ -134,16 +134,17 @@ def pool(specs: list[str]) -> dict:
     """Paired trials of several A/B files pooled: each spec is FILE or FILE:REF:NEW (variant indices, default 0:1;
     NEW is compared against REF trial by trial). Picks, discordant pairs and their exact McNemar p; over the trials
     both picked, the mean total time of each and how many NEW picked sooner, with an exact two-sided sign test."""
-    rows, ref_ok, new_ok, tt = [], [], [], []
-    paths = [Path(spec.split(":")[0]).resolve() for spec in specs]
-    if len(set(paths)) < len(paths):
-        raise SystemExit("--pool: a file is named twice; allowed each file once (its trials would count twice)")
+    parsed = []
     for spec in specs:
         path, *ix = spec.split(":")
         if len(ix) not in (0, 2) or not all(i.isdigit() for i in ix):
             raise SystemExit(f"--pool: {spec!r}: allowed FILE or FILE:REF:NEW with variant indices")
+        parsed.append((path, *((int(x) for x in ix) if ix else (0, 1))))
+    if len({Path(path).resolve() for path, _, _ in parsed}) < len(parsed):
+        raise SystemExit("--pool: a file is named twice; allowed each file once (its trials would count twice)")
+    rows, ref_ok, new_ok, tt = [], [], [], []
+    for path, i, j in parsed:
         r = json.loads(Path(path).read_text())
-        i, j = (int(x) for x in ix) if ix else (0, 1)
         if max(i, j) >= len(r["variants"]):
             raise SystemExit(f"--pool: {path} has {len(r['variants'])} variants; got indices {i}, {j}")
         a, b = r["variants"][i], r["variants"][j]
@@ -210,8 +211,7 @@ def main():
         res = pool(a.pool)
         print(_pool_markdown(res))
         if a.out.endswith(".json"):
-            Path(a.out).write_text(json.dumps(res, indent=1))
-            print("wrote", a.out)
+            _track.write_json(Path(a.out).parent, Path(a.out).name, res)
         return
     if a.merge:
         dest = merge(a.merge, a.out, a.against)

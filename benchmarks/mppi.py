@@ -133,10 +133,11 @@ def main():
     CONFIG, TASK_NOISE = args.config, args.task_noise
     panda = robot.load_panda()
     device = str(jax.devices()[0].device_kind if hasattr(jax.devices()[0], "device_kind") else jax.devices()[0])
+    timed = controller_config(500)  # the settings every step below runs, at K = 500
     res = {"device": device, "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
-           "load_avg_start": os.getloadavg()[0], "config": args.config,
-           "controller": repr(controller_config(500)), "lateral": weights().pose_lateral is not None,
-           "task_noise": controller_config(500).task_noise, "latency": [], "throughput": []}
+           "load_avg_start": os.getloadavg()[0], "config": args.config, "controller": repr(timed),
+           "lateral": weights().pose_lateral is not None, "task_noise": timed.task_noise, "latency": [],
+           "throughput": []}
     lat_ks = tuple(args.samples) if args.samples else ((500, 256, 128, 64) if not args.full else (500, 1000))
     for K in lat_ks:
         r = latency(panda, K, ticks=100 if not args.full else 500)
