@@ -45,11 +45,11 @@ class DBPFConfig:
         isotropic in the joints) and Approach weighs the position error across the approach axis
         (approach_lateral = 50): with isotropic joint noise the weighted mean moves the cup along the arm's
         strong directions, so it drifts sideways on the way down and stalls beside the bin wall. Paired A/Bs on
-        Table III's cells 2, 3, 5, 6, 7, 10, 11, 14, 15, 17, 18, 19, 21, 22, 23 and Table I's cell, 16 seeds
-        each, C MuJoCo: 243 -> 250 of 256 picked (5 / 12 discordant, exact McNemar p 0.14), and on the 225
-        trials both picked with a time (cell 6 kept none) 5.32 -> 4.22 s (sooner in 177, later in 46, sign test
-        p 3e-19; least on the large bin); no collision in either (benchmarks/README.md, "Task-space noise and the
-        lateral weight are the default").
+        Table III's cells 0-12, 14, 15, 17-19, 21-23 and Table I's cell, 16 seeds each, C MuJoCo: 338 -> 346
+        of 352 picked (5 / 13 discordant, exact McNemar p 0.10), and on the 320 trials both picked with a time
+        (cell 6 kept none) 5.26 -> 4.01 s (sooner in 259, later in 59, sign test p 5e-31; least on the large
+        bin); no collision in either (benchmarks/README.md, "Task-space noise and the lateral weight are the
+        default" and the cells after it).
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
         grasp_clearance: candidates whose wrist (link 7, flange, tool and camera spheres: rigid with the tool
