@@ -45,11 +45,11 @@ class DBPFConfig:
         isotropic in the joints) and Approach weighs the position error across the approach axis
         (approach_lateral = 50): with isotropic joint noise the weighted mean moves the cup along the arm's
         strong directions, so it drifts sideways on the way down and stalls beside the bin wall. Paired A/Bs on
-        Table III's cells 0-12, 14, 15, 17-19, 21-23 and Table I's cell, 16 seeds each, C MuJoCo: 338 -> 346
-        of 352 picked (5 / 13 discordant, exact McNemar p 0.10), and on the 320 trials both picked with a time
-        (cell 6 kept none) 5.26 -> 4.01 s (sooner in 259, later in 59, sign test p 5e-31; least on the large
-        bin); no collision in either (benchmarks/README.md, "Task-space noise and the lateral weight are the
-        default" and the cells after it).
+        all 24 of Table III's cells and Table I's cell, 16 seeds each, C MuJoCo: 386 -> 394 of 400 picked
+        (5 / 13 discordant, exact McNemar p 0.10), and on the 368 trials both picked with a time (cell 6 kept
+        none) 5.23 -> 4.08 s (sooner in 297, later in 69, sign test p 8e-35; least on the large bin); no
+        collision in either (benchmarks/README.md, "Task-space noise and the lateral weight are the default"
+        and the cells after it).
         reanchor_q: the optimiser plans from the last command while the measured joints stay within this
             (rad) of it, and from the measurement otherwise.
         grasp_clearance: candidates whose wrist (link 7, flange, tool and camera spheres: rigid with the tool
