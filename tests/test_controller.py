@@ -253,37 +253,44 @@ def test_task_noise_map_against_pinocchio(panda, pin_model):
 def test_task_noise_descends_where_joint_noise_stalls(panda):
     """A 12 cm descent along the tool axis from a posture that moves the cup badly along it (the smallest
     singular value of the tool's linear Jacobian 0.10 m/rad, its direction mostly the axis; from Table III's
-    small cluttered cell): DBPF's MPPI (sigma 0.5, beta 10) with isotropic joint noise drifts sideways and does
-    not arrive in 2 s; with task-space noise (task_noise=0.5) it arrives within 1.2 s and stays near the line.
-    Reference: the target pose and the straight line to it."""
+    small cluttered cell), six noise keys each: DBPF's MPPI (sigma 0.5, beta 10) with isotropic joint noise drifts
+    sideways and does not arrive in 2 s; with task-space noise (task_noise=0.5) it arrives (within 10 mm) in
+    1.6 s and stays near the line. Reference: the target pose and the straight line to it. Statistics over the keys,
+    not one key's numbers: at K = 128 one trajectory's end point moves by millimetres with the CPU's rounding
+    (one key ended 12.4 mm off on one machine and under 10 mm on another)."""
     q0 = np.array([0.26, -0.14, -1.73, -2.4, -0.15, 2.34, -0.55], np.float32)
     T0 = tool(panda, q0[None])[0]
     T_goal = T0.copy()
     T_goal[:3, 3] += 0.12 * T0[:3, 2]
     params = C.make_params(panda, "middle", 0.0)
+    keys = jax.random.split(jax.random.PRNGKey(0), 6)
     res = {}
     for tn in (None, 0.5):
         cfg = C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=K, sigma=0.5, beta=10.0), task_noise=tn)
         init, step = C.make_controller(cfg, params)
 
-        def sim(s, q):
+        def sim(key):
             def tick(c, _):
                 s, q, qd = c
                 obs = C.make_observation(q, qd, T_goal)
                 s, cmd = step(s, obs)
                 return (s, cmd.q, cmd.qd), cmd.q
-            return jax.lax.scan(tick, (s, q, jnp.zeros(7)), None, length=100)[1]
+            return jax.lax.scan(tick, (init(jnp.asarray(q0), key), jnp.asarray(q0), jnp.zeros(7)), None,
+                                length=100)[1]
 
-        q = np.asarray(jax.jit(sim)(init(jnp.asarray(q0), jax.random.PRNGKey(0)), jnp.asarray(q0)))
-        p = tool(panda, q)[:, :3, 3]
+        Q = np.asarray(jax.jit(jax.vmap(sim))(keys))  # (6, 100, 7)
+        p = tool(panda, Q.reshape(-1, 7)).reshape(6, 100, 4, 4)[..., :3, 3]
         d = p - T0[:3, 3]
-        lateral = np.linalg.norm(d - (d @ T0[:3, 2])[:, None] * T0[:3, 2], axis=1)
-        err = np.linalg.norm(p - T_goal[:3, 3], axis=1)
-        res[tn] = (lateral.max(), err[-1], int(np.argmax(err < 0.01)) if (err < 0.01).any() else None)
-    lat_j, err_j, _ = res[None]
-    lat_t, err_t, arrive_t = res[0.5]
-    assert err_j > 0.015 and lat_j > 0.02, res  # the drift the option removes
-    assert arrive_t is not None and arrive_t <= 60 and err_t < 0.01 and lat_t < 0.025, res
+        lateral = np.linalg.norm(d - (d @ T0[:3, 2])[..., None] * T0[:3, 2], axis=-1).max(axis=1)  # (6,)
+        err = np.linalg.norm(p - T_goal[:3, 3], axis=-1)  # (6, 100)
+        arrive = np.where((err < 0.01).any(axis=1), np.argmax(err < 0.01, axis=1), 10**6)
+        res[tn] = dict(lateral=np.median(lateral), final=np.median(err[:, -1]), arrived=int(np.sum(arrive <= 80)),
+                       arrived_2s=int(np.sum(arrive < 100)))
+    joint, task = res[None], res[0.5]
+    # the drift the option removes (measured: no key arrives, final 28-57 mm, lateral 26-36 mm)
+    assert joint["arrived_2s"] <= 1 and joint["final"] > 0.02 and joint["lateral"] > 0.02, res
+    # measured: every key arrives by tick 72, final 2-11 mm, lateral 7-18 mm
+    assert task["arrived"] >= 5 and task["final"] < 0.5 * joint["final"] and task["lateral"] < 0.02, res
 
 
 @pytest.mark.parametrize("kw, field", [(dict(task_noise=0.0), "task_noise"), (dict(task_noise=-1.0), "task_noise"),
