@@ -39,6 +39,12 @@ class ControllerConfig:
             of J J^T), so the weighted mean drifts along them wherever the cost is flat across the target
             (benchmarks/README.md).
         task_noise_null: with task_noise, the scale of the null-space part (the arm's self-motion).
+        task_noise_damping: with task_noise, the damping lambda^2 of the pseudo-inverse (m^2):
+            J^+ = J^T (J J^T + lambda^2 I)^-1. Along a weak direction of the arm (singular value s) the joint noise
+            grows as s / (s^2 + lambda^2): that is what lets the cup descend along a weak direction, and what makes
+            the samples noisy where the arm nears a singularity. 1e-3 (the default) keeps the descent;
+            1e-2 steadies a K = 128 robot loop near the edge of the workspace but slows the descent (both
+            measured: benchmarks/README.md, "Why the robot loop swings at K = 128").
     """
 
     mppi: mppi.MPPIConfig = mppi.MPPIConfig()
@@ -46,6 +52,7 @@ class ControllerConfig:
     brake: float = 0.5
     task_noise: float | None = None
     task_noise_null: float = 1.0
+    task_noise_damping: float = 1e-3
 
     @property
     def dt_ctrl(self) -> float:
@@ -60,6 +67,9 @@ class ControllerConfig:
             raise ValueError(f"ControllerConfig.task_noise must be None or in (0, 10] m/rad, got {self.task_noise}")
         if not 0 <= self.task_noise_null <= 10:
             raise ValueError(f"ControllerConfig.task_noise_null must be in [0, 10], got {self.task_noise_null}")
+        if not 0 < self.task_noise_damping <= 1:
+            raise ValueError("ControllerConfig.task_noise_damping must be in (0, 1] m^2, "
+                             f"got {self.task_noise_damping}")
 
 
 @flax.struct.dataclass
@@ -203,7 +213,7 @@ def make_controller(cfg: ControllerConfig, params: ControllerParams):
 
         noise_map = None
         if cfg.task_noise is not None:  # static: without it nothing is traced
-            noise_map = task_noise_map(panda, q, cfg.task_noise, cfg.task_noise_null)
+            noise_map = task_noise_map(panda, q, cfg.task_noise, cfg.task_noise_null, cfg.task_noise_damping)
         ms, sample_costs, aux = mppi.iterate(state.mppi, q, qd, cost_fn, mcfg, -u_max, u_max, noise_map)
         n_bad = jnp.sum(~jnp.all(jnp.isfinite(sample_costs), axis=-1))
         mean_ok = jnp.all(jnp.isfinite(ms.mean))

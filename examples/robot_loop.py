@@ -66,19 +66,12 @@ def arm_mjcf(panda: robot.Panda, kp: float = 4000.0, kv: float = 200.0) -> str:
             f"</worldbody><actuator>{acts}</actuator></mujoco>")
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=6.0, help="length of the run (s)")
-    ap.add_argument("--samples", type=int, default=128, help="MPPI samples K (the config's num_samples)")
-    ap.add_argument("--config", choices=("dbpf", "storm"), default="dbpf",
-                    help="dbpf: DBPFConfig's controller settings; storm: a bare ControllerConfig")
-    ap.add_argument("--seed", type=int, default=0, help="the MPPI noise's PRNG key")
-    ap.add_argument("--out", type=Path, default=None, help="folder for robot_loop_<config>.json")
-    args = ap.parse_args()
+def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds: float = 6.0, on_tick=None):
+    """The loop: the controller at 50 Hz, Ruckig and the servos at 1 kHz, the target moving at 10 cm/s.
 
-    panda = robot.load_panda()
-    cfg = (DBPFConfig.controller_sized(args.samples) if args.config == "dbpf"
-           else C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=args.samples)))
+    on_tick(t, q (7,) measured joints, e (3,) tool minus target (m), cmd) is called after each tick.
+    Returns (latencies of the jitted step (s), tool errors (m), safe stops, Ruckig errors, compile time (s)).
+    """
     init, step = C.make_controller(cfg, C.make_params(panda, "middle", 0.0))
     step = jax.jit(step)
 
@@ -94,13 +87,13 @@ def main():
     v = np.array([0.0, 0.1, 0.0])  # the target moves at 10 cm/s
     weights = CostWeights.default()
 
-    state = init(jnp.asarray(q0, jnp.float32), jax.random.PRNGKey(args.seed))
+    state = init(jnp.asarray(q0, jnp.float32), jax.random.PRNGKey(seed))
     obs = C.make_observation(q0, np.zeros(7), T0, v_bin=v, weights=weights)
     t0 = time.perf_counter()
     jax.block_until_ready(step(state, obs))
     compile_s = time.perf_counter() - t0
 
-    n_ticks = int(round(args.seconds / cfg.dt_ctrl))
+    n_ticks = int(round(seconds / cfg.dt_ctrl))
     lat, err, stops = [], [], 0
     for k in range(n_ticks):
         t = k * cfg.dt_ctrl
@@ -120,9 +113,28 @@ def main():
             q_cmd, qd_cmd, _ = interp.step()
             d.ctrl[:7], d.ctrl[7:] = q_cmd, qd_cmd
             mujoco.mj_step(m, d)
-        T_next = T0[:3, 3] + v * (t + cfg.dt_ctrl)
-        err.append(float(np.linalg.norm(np.asarray(tool(jnp.asarray(d.qpos, jnp.float32)))[:3, 3] - T_next)))
+        e = np.asarray(tool(jnp.asarray(d.qpos, jnp.float32)))[:3, 3] - (T0[:3, 3] + v * (t + cfg.dt_ctrl))
+        err.append(float(np.linalg.norm(e)))
+        if on_tick is not None:
+            on_tick(t + cfg.dt_ctrl, np.array(d.qpos[:7]), e, cmd)
+    return lat, err, stops, interp.errors, compile_s
 
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=6.0, help="length of the run (s)")
+    ap.add_argument("--samples", type=int, default=128, help="MPPI samples K (the config's num_samples)")
+    ap.add_argument("--config", choices=("dbpf", "storm"), default="dbpf",
+                    help="dbpf: DBPFConfig's controller settings; storm: a bare ControllerConfig")
+    ap.add_argument("--seed", type=int, default=0, help="the MPPI noise's PRNG key")
+    ap.add_argument("--out", type=Path, default=None, help="folder for robot_loop_<config>.json")
+    args = ap.parse_args()
+
+    panda = robot.load_panda()
+    cfg = (DBPFConfig.controller_sized(args.samples) if args.config == "dbpf"
+           else C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=args.samples)))
+    lat, err, stops, ruckig_errors, compile_s = run_loop(panda, cfg, args.seed, args.seconds)
+    n_ticks = len(lat)
     lat_ms = np.array(lat) * 1e3
     steady = np.array(err[n_ticks // 2:])
     report = {
@@ -132,14 +144,14 @@ def main():
         "step_p99_ms": float(np.percentile(lat_ms, 99)), "step_max_ms": float(lat_ms.max()),
         "ticks": n_ticks, "over_20ms": int(np.sum(lat_ms > 20.0)),
         "steady_error_mean_mm": float(steady.mean() * 1e3), "steady_error_max_mm": float(steady.max() * 1e3),
-        "safe_stops": stops, "ruckig_errors": interp.errors,
+        "safe_stops": stops, "ruckig_errors": ruckig_errors,
     }
     print(f"robot loop: {n_ticks} ticks at 50 Hz, MuJoCo at 1 kHz, K={args.samples}, H={cfg.mppi.horizon}, "
           f"--config {args.config}, {report['device']}")
     print(f"  jitted step: p50 {report['step_p50_ms']:.2f} ms, p99 {report['step_p99_ms']:.2f} ms, "
           f"max {report['step_max_ms']:.2f} ms, {report['over_20ms']} ticks over 20 ms (compile {compile_s:.1f} s)")
     print(f"  tool vs target moving at 10 cm/s (last half): mean {report['steady_error_mean_mm']:.1f} mm, "
-          f"max {report['steady_error_max_mm']:.1f} mm; safe stops {stops}, Ruckig errors {interp.errors}")
+          f"max {report['steady_error_max_mm']:.1f} mm; safe stops {stops}, Ruckig errors {ruckig_errors}")
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"robot_loop_{args.config}.json").write_text(json.dumps(report, indent=2))

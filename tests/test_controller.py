@@ -250,6 +250,31 @@ def test_task_noise_map_against_pinocchio(panda, pin_model):
         n += 1
 
 
+def test_task_noise_damping_against_numpy(panda, pin_model):
+    """ControllerConfig.task_noise_damping is the lambda^2 of J^+ = J^T (J J^T + lambda^2 I)^-1: the map's first
+    block against NumPy's closed form with Pinocchio's J at eight random postures, near singular ones included
+    (their smallest singular values 0.02-0.22 m/rad), where a larger damping shrinks the joint noise along the
+    weak direction as s / (s^2 + lambda^2)."""
+    import pinocchio as pin
+
+    model, data, frame = pin_model
+    rng = np.random.default_rng(7)
+    lo, hi = np.asarray(panda.q_min), np.asarray(panda.q_max)
+    f = jax.jit(lambda q, d: C.task_noise_map(panda, q, 0.5, 1.0, d))
+    S = np.diag([0.5] * 3 + [1.0] * 3)
+    for _ in range(8):
+        q = rng.uniform(lo, hi)
+        J = pin.computeFrameJacobian(model, data, q, frame, pin.LOCAL_WORLD_ALIGNED)
+        for lam2 in (1e-3, 1e-2):
+            ref = J.T @ np.linalg.inv(J @ J.T + lam2 * np.eye(6)) @ S
+            M = np.asarray(f(jnp.asarray(q, jnp.float32), lam2), np.float64)
+            np.testing.assert_allclose(M[:, :6], ref, atol=2e-3 * max(1.0, np.abs(ref).max()))
+    # the config's default is the map's own, so the default controller's compiled step is the one before the field
+    import inspect
+
+    assert C.ControllerConfig().task_noise_damping == inspect.signature(C.task_noise_map).parameters["damping"].default
+
+
 def test_task_noise_descends_where_joint_noise_stalls(panda):
     """A 12 cm descent along the tool axis from a posture that moves the cup badly along it (the smallest
     singular value of the tool's linear Jacobian 0.10 m/rad, its direction mostly the axis; from Table III's
@@ -294,7 +319,8 @@ def test_task_noise_descends_where_joint_noise_stalls(panda):
 
 
 @pytest.mark.parametrize("kw, field", [(dict(task_noise=0.0), "task_noise"), (dict(task_noise=-1.0), "task_noise"),
-                                       (dict(task_noise_null=-0.5), "task_noise_null")])
+                                       (dict(task_noise_null=-0.5), "task_noise_null"),
+                                       (dict(task_noise_damping=0.0), "task_noise_damping")])
 def test_task_noise_settings_are_checked(kw, field):
     with pytest.raises(ValueError, match=f"ControllerConfig.{field} must"):
         C.ControllerConfig(**kw)
