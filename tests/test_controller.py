@@ -86,15 +86,21 @@ def run(ctrl, q0, T_targets, v_bin=np.zeros(3), bin_pose=(10.0, 0.0, 0.0), weigh
 
 
 def test_reaches_static_pose(panda, ctrl):
+    """A reachable pose (forward kinematics of a known posture) held over the last 10 of 200 ticks, four noise
+    keys: the largest position error of each key within 8 mm and their median within 5 mm, orientation within
+    0.05 rad. Measured: 1.1-4.5 mm, median 2.9 mm, 0.012-0.015 rad on an AVX-512 CPU, 1.1-4.7 mm with XLA held to
+    AVX2; key 0 alone (4.5 / 4.7 mm) was too near the old one-key bound of 5 mm for a test other CPUs run."""
     q0 = np.array(robot.Q_HOME, np.float32)
     q_goal = q0 + np.array([0.4, 0.3, -0.2, 0.3, 0.2, -0.3, 0.3], np.float32)
     T_goal = tool(panda, q_goal[None])[0]
-    q, qd, stop = run(ctrl, q0, np.broadcast_to(T_goal, (N_TICKS, 4, 4)))
-    T = tool(panda, q[-10:])
-    pos = np.linalg.norm(T[:, :3, 3] - T_goal[:3, 3], axis=-1)
-    assert not stop.any()
-    assert pos.max() < 0.005, pos
-    assert rot_err(T[:, :3, :3], T_goal[:3, :3]).max() < 0.05
+    pos_max = []
+    for key in range(4):
+        q, qd, stop = run(ctrl, q0, np.broadcast_to(T_goal, (N_TICKS, 4, 4)), key=key)
+        T = tool(panda, q[-10:])
+        pos_max.append(np.linalg.norm(T[:, :3, 3] - T_goal[:3, 3], axis=-1).max())
+        assert not stop.any()
+        assert rot_err(T[:, :3, :3], T_goal[:3, :3]).max() < 0.05, key
+    assert max(pos_max) < 0.008 and np.median(pos_max) < 0.005, np.round(pos_max, 4)
 
 
 N_TICKS = 200  # every closed-loop run has this length: one compiled scan
