@@ -30,10 +30,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
-from robot_loop import run_loop  # noqa: E402
+from robot_loop import loop_config, run_loop  # noqa: E402
 
 from dbpf_jax import controller as C, mppi, robot  # noqa: E402
-from dbpf_jax.agent import DBPFConfig  # noqa: E402
 
 _TICK: list = []  # (ess, median discounted cost) of the last mppi.weights call
 _weights = mppi.weights
@@ -47,9 +46,7 @@ def _traced_weights(costs, cfg):
 
 
 def controller(config: str, samples: int, damping: float | None) -> C.ControllerConfig:
-    if config == "storm":
-        return C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=samples))
-    cfg = DBPFConfig.controller_sized(samples)
+    cfg = loop_config(config, samples)
     return cfg if damping is None else dataclasses.replace(cfg, task_noise_damping=damping)
 
 

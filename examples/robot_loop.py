@@ -66,6 +66,13 @@ def arm_mjcf(panda: robot.Panda, kp: float = 4000.0, kv: float = 200.0) -> str:
             f"</worldbody><actuator>{acts}</actuator></mujoco>")
 
 
+def loop_config(config: str, samples: int) -> C.ControllerConfig:
+    """--config's controller settings at K = samples: "dbpf" DBPFConfig's, "storm" a bare ControllerConfig's."""
+    if config == "dbpf":
+        return DBPFConfig.controller_sized(samples)
+    return C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=samples))
+
+
 def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds: float = 6.0, on_tick=None):
     """The loop: the controller at 50 Hz, Ruckig and the servos at 1 kHz, the target moving at 10 cm/s.
 
@@ -131,8 +138,7 @@ def main():
     args = ap.parse_args()
 
     panda = robot.load_panda()
-    cfg = (DBPFConfig.controller_sized(args.samples) if args.config == "dbpf"
-           else C.ControllerConfig(mppi=mppi.MPPIConfig(num_samples=args.samples)))
+    cfg = loop_config(args.config, args.samples)
     lat, err, stops, ruckig_errors, compile_s = run_loop(panda, cfg, args.seed, args.seconds)
     n_ticks = len(lat)
     lat_ms = np.array(lat) * 1e3
