@@ -8,7 +8,8 @@ tests against EnvConfig.align_max_deg), the tool pose and the controller's targe
 first tick of a Pick: the object touched and its geom type, that angle, the tool axis against the target's, and
 how far beside the chosen point the cup touched (the lateral miss: the tool frame's offset from the target's
 approach line) and how far the chosen point still lay ahead along that line (axial; negative: the cup is past
-it, as where it touches the side of a round object below the chosen crest); and for every Approach the lateral and axial error 0, 0.2, 0.5, 1 and 1.5 s in.
+it, as where it touches the side of a round object below the chosen crest); and for every Approach the lateral
+and axial error 0, 0.2, 0.5, 1 and 1.5 s in.
 
     python benchmarks/contact_trace.py --config table3 --cell 3 --trials 0,1,...,15 --out benchmarks/results/cpu
     python benchmarks/contact_trace.py ... --variant approach_lateral=200.0

@@ -10,7 +10,8 @@ same keys, to tell a float32 / MJX collision effect from a layout that is unstab
 
 Variants: base (C MuJoCo's solver settings, 4 iterations / 6 line-search steps, put on MJX as they are; MJX
 itself now uses 12 / 12, sim.mjx_model), iter (12 / 12), dt2 (2 ms x 10 substeps), static (no conveyor), soft
-(contact solref 0.008 -> 0.02), margin (1 mm contact margin on objects), elliptic (elliptic friction cones). Run with JAX_ENABLE_X64=1 for the float64 row (a separate process).
+(contact solref 0.008 -> 0.02), margin (1 mm contact margin on objects), elliptic (elliptic friction cones).
+Run with JAX_ENABLE_X64=1 for the float64 row (a separate process).
 Writes DIR/mjx_stability[_x64].json.
 """
 

@@ -32,7 +32,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="folder for perception.json")
     p.add_argument("--full", action="store_true", help="GPU scale: batch 4096, no chunking")
     p.add_argument("--batch", type=int, default=None, help="episodes (default 1024; 4096 with --full)")
-    p.add_argument("--chunk", type=int, default=None, help="episodes per vmapped call (default 32; the whole batch with --full)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="episodes per vmapped call (default 32; the whole batch with --full)")
     p.add_argument("--width", type=int, default=128)
     p.add_argument("--height", type=int, default=75)
     p.add_argument("--reps", type=int, default=None, help="timed repetitions (default 20 single / 2 batch)")

@@ -115,7 +115,8 @@ class DBPFConfig:
         if self.approach_lateral is not None and not 0.0 <= self.approach_lateral <= 1e4:
             raise ValueError(f"DBPFConfig.approach_lateral must be None or in [0, 1e4], got {self.approach_lateral}")
         if self.approach_funnel is not None and not 0.001 <= self.approach_funnel <= 0.2:
-            raise ValueError(f"DBPFConfig.approach_funnel must be None or in [0.001, 0.2] m, got {self.approach_funnel}")
+            raise ValueError(f"DBPFConfig.approach_funnel must be None or in [0.001, 0.2] m, "
+                             f"got {self.approach_funnel}")
         if not 0.0 <= self.lookahead <= 2.0:
             raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
 

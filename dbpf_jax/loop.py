@@ -87,7 +87,8 @@ def _tamn_scorer(T_world_base: tuple):
     from dbpf_jax.tamn import load_tamn, make_tamn_scorer
 
     # tamn_cell: trained on the picking region of the cell in scene.py (tamn.CELL_WORKSPACE)
-    return make_tamn_scorer(load_tamn(os.environ.get("DBPF_TAMN_DIR"), name="tamn_cell"), jnp.asarray(np.array(T_world_base).reshape(4, 4), jnp.float32))
+    return make_tamn_scorer(load_tamn(os.environ.get("DBPF_TAMN_DIR"), name="tamn_cell"),
+                            jnp.asarray(np.array(T_world_base).reshape(4, 4), jnp.float32))
 
 
 class Episodes:

@@ -20,7 +20,8 @@ from dbpf_jax import loop, loop_mjx
 from dbpf_jax.experiments import Cell
 
 cell = Cell("middle", 1, "cluttered", "constant", 0.08)
-cells = [cell, Cell("middle", 1, "cluttered", "disturbed", 0.08), Cell("middle", 1, "cluttered", "varying", (0.06, 0.1))]
+cells = [cell, Cell("middle", 1, "cluttered", "disturbed", 0.08),
+         Cell("middle", 1, "cluttered", "varying", (0.06, 0.1))]
 methods = ["dbpf", "dbpf-no-rs", "dbpf-no-vm"]
 lc = dataclasses.replace(loop.LoopConfig.quality("fast"), max_time=0.2, chunk_ticks=2)
 ep = loop.Episodes(cell, "mjx", lc)

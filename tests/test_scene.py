@@ -33,7 +33,8 @@ def test_model_loads_with_primitive_collision_geometry(middle11):
     allowed = {mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE}
     assert colliding.sum() >= 11 + 5 + 2
     assert all(mujoco.mjtGeom(t) in allowed for t in m.geom_type[colliding])
-    assert not np.any(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH) and not np.any(m.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER)
+    assert not np.any(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH)
+    assert not np.any(m.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER)
     assert m.nmat > 0 and m.neq == 11 and not np.any(m.eq_active0)
     mjx.put_model(m)
 

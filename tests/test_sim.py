@@ -202,7 +202,8 @@ def test_driving_into_the_bin_wall_is_a_collision(cpu_env, panda):
     for t in range(150):
         q_new = ik(q, q.dtype.type(1.0) * target)
         q_new = q + jnp.clip(q_new - q, -0.02, 0.02)
-        st = cpu_env.step_batch(st, sim.Command(q=q_new[None], qd=((q_new - q) / 0.02)[None], vacuum=jnp.zeros(1, bool)))
+        cmd = sim.Command(q=q_new[None], qd=((q_new - q) / 0.02)[None], vacuum=jnp.zeros(1, bool))
+        st = cpu_env.step_batch(st, cmd)
         q = q_new
     m = cpu_env.metrics(st)
     assert bool(m.collision[0]) and np.isfinite(m.t_collision[0]) and not bool(m.success[0])
@@ -246,7 +247,8 @@ def test_mjx_agrees_with_cpu_and_masks_nan(cpu_pick):
     np.testing.assert_allclose(np.asarray(q[1, 3]), np.asarray(q[1, 1]))  # frozen after the blow-up
 
 
-@pytest.mark.skipif(not os.environ.get("DBPF_SLOW_TESTS"), reason="MJX on a CPU: ~200 ticks, minutes; set DBPF_SLOW_TESTS=1")
+@pytest.mark.skipif(not os.environ.get("DBPF_SLOW_TESTS"),
+                    reason="MJX on a CPU: ~200 ticks, minutes; set DBPF_SLOW_TESTS=1")
 def test_scripted_pick_same_outcome_on_mjx(cpu_pick):
     st_cpu, cmds, _ = cpu_pick
     env = sim.make_env(PICK, "mjx")

@@ -30,7 +30,8 @@ def main(argv=None) -> int:
     s = tamn.train(tamn.TrainConfig(), args.out / "data", args.out / "fit", ws)
     print(json.dumps(s, indent=1))
     if args.export is not None:
-        print("exported:", tamn.export(args.out / "fit", args.export, extra={"data": tamn._as_dict(dcfg)}, name=args.name))
+        print("exported:", tamn.export(args.out / "fit", args.export, extra={"data": tamn._as_dict(dcfg)},
+                                       name=args.name))
     return 0
 
 

@@ -13,7 +13,8 @@ def add_arguments(p):
     p.add_argument("--out", default="demo.gif", help="GIF (or MP4) to write; a PNG of the last frame goes beside it")
     p.add_argument("--batch", type=int, default=4, help="episodes stepped together (default %(default)s)")
     p.add_argument("--ticks", type=int, default=1000,
-                   help="50 Hz control ticks at most (default %(default)s: the sweeps' 20 s episode; it ends at the pick)")
+                   help="50 Hz control ticks at most (default %(default)s: the sweeps' 20 s episode; "
+                        "it ends at the pick)")
     p.add_argument("--backend", default="cpu", choices=("cpu", "mjx"))
     p.add_argument("--camera", default="env", choices=("env", "wrist", "overview"))
     p.add_argument("--every", type=int, default=3, help="keep every n-th tick as a frame (default %(default)s)")
@@ -139,6 +140,7 @@ def main(args) -> int:
           f"{args.ticks} ticks in {wall:.1f} s (rendering included)")
     for i in range(args.batch):
         print(f"  episode {i}: success {bool(m_.success[i])}, picked {int(m_.picked[i])}, "
-              f"lift at {float(m_.t_lift[i]):.2f} s, collision {bool(m_.collision[i])}, unstable {bool(m_.unstable[i])}")
+              f"lift at {float(m_.t_lift[i]):.2f} s, collision {bool(m_.collision[i])}, "
+              f"unstable {bool(m_.unstable[i])}")
     print(f"wrote {out} ({len(frames)} frames) and {out.with_suffix('.png')}")
     return 0

@@ -75,7 +75,8 @@ def main(args) -> int:
         want = [m.strip() for m in args.methods.split(",") if m.strip()]
         bad = [m for m in want if m not in cfg.methods]
         if not want or bad:
-            raise SystemExit(f"--methods: allowed a comma-separated subset of {list(cfg.methods)}; got {args.methods!r}")
+            raise SystemExit(f"--methods: allowed a comma-separated subset of {list(cfg.methods)}; "
+                             f"got {args.methods!r}")
         cfg = dataclasses.replace(cfg, methods=tuple(m for m in cfg.methods if m in want))
     cfg = _only(cfg, "objects", args.objects, int)
     cfg = _only(cfg, "bin", args.bins, str, flag="--bins")

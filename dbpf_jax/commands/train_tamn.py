@@ -17,7 +17,8 @@ def presets(small: bool):
     from dbpf_jax.tamn import DataConfig, TrainConfig
 
     if small:
-        return DataConfig(n_poses=768, chunk_size=256), TrainConfig(epochs=20, batch_size=64, lr=1e-3, width=64, depth=2)
+        return (DataConfig(n_poses=768, chunk_size=256),
+                TrainConfig(epochs=20, batch_size=64, lr=1e-3, width=64, depth=2))
     return DataConfig(), TrainConfig()
 
 
