@@ -21,6 +21,10 @@
 #             "highest" (JAX_DEFAULT_MATMUL_PRECISION=float32 before a sweep or ab runs it in true float32)
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500)
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
+#   cache     Warp's kernel cache (~/.cache/warp) as $OUT/warp_cache.tar.xz, and the sizes of it and of JAX's
+#             cache in $OUT/cache_sizes.txt: run it last in a call after a sweep; carried back next session in
+#             .warpcache/ (with .carry1: a carry-only call), it is unpacked before any stage, so a fresh machine skips
+#             Warp's kernel compile (204 s a process on 2026-12-20) if the tarball fits the carry
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
@@ -35,7 +39,9 @@
 # 160-200 s, compile included; on JAX a batch of 100 did not end within 240 s. Warp's first use on a fresh machine
 # compiles its kernels for minutes; later calls on the same machine reuse its kernel cache. Measured on a fresh H200:
 # 122 s of Warp kernel compile inside the first batch of 300 (288 s in all), so a fresh machine needs about 450 s
-# of device time for one batch (start, the two warp calls, the batch). SHARDS=2 on a fresh H100 (2026-12-14): two
+# of device time for one batch (start, the two warp calls, the batch); on a fresh H200 on 2026-12-20, 204 s in each
+# of two table3 processes (43 modules, compiled by both at once), and two batches of 400 then stored nothing inside
+# `timeout 480`; on the warm machine the same pair took 171-189 s. SHARDS=2 on a fresh H100 (2026-12-14): two
 # table3 batches of 400 ended together in 375 s (setup with Warp's compile 140 s, XLA compile 41 s, each in both
 # processes at once), about 460 s one after the other; the GPU ran 8,080 episode-ticks/s for the two together. On a
 # warm machine (Warp's kernels cached) the same pair of batches took 205 s, and one table2 batch of 300 160 s
@@ -67,6 +73,10 @@ if [ "$(cat /tmp/site/.dbpf_stamp 2>/dev/null)" != "$stamp" ]; then
     || exit 1
   for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
   echo "$stamp" > /tmp/site/.dbpf_stamp
+fi
+if [ -f .warpcache/warp_cache.tar.xz ] && [ ! -e /tmp/.dbpf_warpcache ]; then  # once a machine (see the cache stage)
+  mkdir -p "$HOME/.cache" && tar -C "$HOME/.cache" -xJf .warpcache/warp_cache.tar.xz && touch /tmp/.dbpf_warpcache \
+    || echo "warp cache: unpacking .warpcache/warp_cache.tar.xz failed; Warp compiles its kernels" >&2
 fi
 export PYTHONPATH=/tmp/site:$PWD DBPF_PANDA_DESCRIPTION=$PWD/.gpu/panda_description DBPF_JAX_CACHE=/tmp/jax_cache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
@@ -155,6 +165,10 @@ for stage in "$@"; do
       python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
       JAX_ENABLE_X64=1 python3 benchmarks/mjx_stability.py --out "$OUT" --variants base \
         ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp ;;
+    cache)
+      du -sh "$HOME/.cache/warp" /tmp/jax_cache 2>&1 | tee "$OUT/cache_sizes.txt"
+      [ -d "$HOME/.cache/warp" ] && tar -C "$HOME/.cache" -cJf "$OUT/warp_cache.tar.xz" warp \
+        && ls -la "$OUT/warp_cache.tar.xz" | tee -a "$OUT/cache_sizes.txt" ;;
     *) echo "unknown stage $stage" >&2; exit 2 ;;
   esac
 done
