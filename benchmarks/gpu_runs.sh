@@ -23,8 +23,10 @@
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #   cache     Warp's kernel cache (~/.cache/warp) as $OUT/warp_cache.tar.xz, and the sizes of it and of JAX's
 #             cache in $OUT/cache_sizes.txt: run it last in a call after a sweep; carried back next session in
-#             .warpcache/ (with .carry1: a carry-only call), it is unpacked before any stage, so a fresh machine skips
-#             Warp's kernel compile (204 s a process on 2026-12-20) if the tarball fits the carry
+#             .warpcache/ it is unpacked before the install and any stage (a call carrying .warpcache alone may run
+#             `bash benchmarks/gpu_runs.sh`: it unpacks, then stops at the missing .whl), so a fresh machine skips
+#             Warp's kernel compile (204 s a process on 2026-12-20) if the tarball fits a carry (.carry1 and the
+#             tree leave only a few MB of the 64 MiB)
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
@@ -65,6 +67,10 @@ set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 export MUJOCO_GL=egl PYTHONUNBUFFERED=1 XLA_FLAGS=--xla_gpu_triton_gemm_any=true
+if [ -f .warpcache/warp_cache.tar.xz ] && [ ! -e /tmp/.dbpf_warpcache ]; then  # once a machine (see the cache stage)
+  mkdir -p "$HOME/.cache" && tar -C "$HOME/.cache" -xJf .warpcache/warp_cache.tar.xz && touch /tmp/.dbpf_warpcache \
+    || echo "warp cache: unpacking .warpcache/warp_cache.tar.xz failed; Warp compiles its kernels" >&2
+fi
 # Install once a machine: a second gpu_runs.sh started beside a running one (e.g. an A/B beside a sweep) must not
 # rewrite the packages and libraries the first one has loaded.
 stamp=$(ls .whl .gl | md5sum)
@@ -73,10 +79,6 @@ if [ "$(cat /tmp/site/.dbpf_stamp 2>/dev/null)" != "$stamp" ]; then
     || exit 1
   for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
   echo "$stamp" > /tmp/site/.dbpf_stamp
-fi
-if [ -f .warpcache/warp_cache.tar.xz ] && [ ! -e /tmp/.dbpf_warpcache ]; then  # once a machine (see the cache stage)
-  mkdir -p "$HOME/.cache" && tar -C "$HOME/.cache" -xJf .warpcache/warp_cache.tar.xz && touch /tmp/.dbpf_warpcache \
-    || echo "warp cache: unpacking .warpcache/warp_cache.tar.xz failed; Warp compiles its kernels" >&2
 fi
 export PYTHONPATH=/tmp/site:$PWD DBPF_PANDA_DESCRIPTION=$PWD/.gpu/panda_description DBPF_JAX_CACHE=/tmp/jax_cache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
