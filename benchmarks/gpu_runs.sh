@@ -56,8 +56,8 @@
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
 #
 # Carry (benchmarks/gpu_carry.sh builds all of them on a new checkout in one command, 2 min here; on 2026-12-20
-# .carry2 .whl .gpu .gl and the tree came to 61.7 MB of the 64 MiB): .whl (mujoco 4.0.1, mujoco-core, mujoco-mjx
-# 3.17.0, glfw, pyopengl, trimesh, ruckig 0.19.4 and, for the baselines' planners, ompl 2.0.1 (4.5 MB);
+# .carry2 .whl .gpu .gl and the tree came to 61.7 MB of the 64 MiB): .whl (mujoco, mujoco-core, mujoco-mjx, glfw,
+# pyopengl, trimesh, ruckig and, for the baselines' planners, ompl (4.5 MB), at pyproject.toml's pins;
 # ../shared/device/wheels.sh; leave mujoco-studio's 8.7 MB wheel, the viewer, out: nothing imports it, and without
 # it .carry2 .whl .gpu .gl and the tree fit the 64 MiB carry),
 # .gpu (panda_description from example-robot-data, and results/*.sqlite of an earlier, interrupted call: the
@@ -67,8 +67,9 @@ set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 export MUJOCO_GL=egl PYTHONUNBUFFERED=1 XLA_FLAGS=--xla_gpu_triton_gemm_any=true
+cache_home=$HOME/.cache  # Warp keeps its kernel cache in $cache_home/warp
 if [ -f .warpcache/warp_cache.tar.xz ] && [ ! -e /tmp/.dbpf_warpcache ]; then  # once a machine (see the cache stage)
-  mkdir -p "$HOME/.cache" && tar -C "$HOME/.cache" -xJf .warpcache/warp_cache.tar.xz && touch /tmp/.dbpf_warpcache \
+  mkdir -p "$cache_home" && tar -C "$cache_home" -xJf .warpcache/warp_cache.tar.xz && touch /tmp/.dbpf_warpcache \
     || echo "warp cache: unpacking .warpcache/warp_cache.tar.xz failed; Warp compiles its kernels" >&2
 fi
 # Install once a machine: a second gpu_runs.sh started beside a running one (e.g. an A/B beside a sweep) must not
@@ -168,8 +169,8 @@ for stage in "$@"; do
       JAX_ENABLE_X64=1 python3 benchmarks/mjx_stability.py --out "$OUT" --variants base \
         ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp ;;
     cache)
-      du -sh "$HOME/.cache/warp" /tmp/jax_cache 2>&1 | tee "$OUT/cache_sizes.txt"
-      [ -d "$HOME/.cache/warp" ] && tar -C "$HOME/.cache" -cJf "$OUT/warp_cache.tar.xz" warp \
+      du -sh "$cache_home/warp" "$DBPF_JAX_CACHE" 2>&1 | tee "$OUT/cache_sizes.txt"
+      [ -d "$cache_home/warp" ] && tar -C "$cache_home" -cJf "$OUT/warp_cache.tar.xz" warp \
         && ls -la "$OUT/warp_cache.tar.xz" | tee -a "$OUT/cache_sizes.txt" ;;
     *) echo "unknown stage $stage" >&2; exit 2 ;;
   esac
