@@ -52,7 +52,7 @@
 # 2026-12-20 (second session) waiting out every none_now window did not help: in 100 minutes seven calls naming
 # nvidia-h200 (180 s each) and three naming nvidia-h100-x1 (90 s; 15 s inside a none_now window) got no machine
 # and spent 1,636 s of the 1,800; below ~700 s left the large Table III call no longer fits, so spend the last
-# tries on a short stage (mppi: install and two latency runs, ~150 s).
+# tries on a short stage (mppi with --samples 500 1000, both configs, the install: 253 s on an H200).
 # A call that names kind nvidia-h100-x1 tries only an H100, so a refused start costs 90 s, not 180 s (the H100
 # try, then the H200 try); in a none_now window such a call costs 15 s (2026-12-17).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
