@@ -52,7 +52,7 @@
 # 2026-12-20 (second session) waiting out every none_now window did not help: in 100 minutes seven calls naming
 # nvidia-h200 (180 s each) and three naming nvidia-h100-x1 (90 s; 15 s inside a none_now window) got no machine
 # and spent 1,636 s of the 1,800; below ~700 s left the large Table III call no longer fits, so spend the last
-# tries on a short stage (mppi with --samples 500 1000, both configs, the install: 253 s on an H200).
+# tries on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install: 253 s on an H200).
 # A call that names kind nvidia-h100-x1 tries only an H100, so a refused start costs 90 s, not 180 s (the H100
 # try, then the H200 try); in a none_now window such a call costs 15 s (2026-12-17).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
@@ -144,9 +144,12 @@ for stage in "$@"; do
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
-    mppi)  # no MJX, no Warp: a call with .whl .gpu .gl only
-      python3 benchmarks/mppi.py --full --out "$OUT" 2>&1 | tail -12  # DBPF's controller settings: mppi_dbpf.json
-      python3 benchmarks/mppi.py --full --config storm --out "$OUT" 2>&1 | tail -12 ;;  # the earlier rows': mppi.json
+    mppi)  # no MJX, no Warp: a call with .whl .gpu .gl only. MPPI_SAMPLES="500 1000": latency at those K only
+      # (skips the batch runs; how the 2026-12-20 H200 rows were made)
+      python3 benchmarks/mppi.py --full ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --out "$OUT" 2>&1 \
+        | tail -12  # DBPF's controller settings: mppi_dbpf.json
+      python3 benchmarks/mppi.py --full ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --config storm --out "$OUT" 2>&1 \
+        | tail -12 ;;  # the earlier rows' settings: mppi.json
     ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call). AB_VARIANTS="v1;v2;..."
       # runs each variant in its own process at once (AB_ARGS then holds only the rest, e.g. "--config table1"),
       # so their compiles and batches overlap on the GPU, and joins their files into agent_ab_merged.json
