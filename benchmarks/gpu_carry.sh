@@ -10,8 +10,7 @@
 #             visual .dae meshes that nothing loads (DBPF_PANDA_DESCRIPTION points robot.py at it)
 #   benchmarks/gpu_carry.sh [PYTHON]    (from the repository root; PYTHON: a python with the package installed,
 #                                        default .venv/bin/python)
-# Then: call 1 carries [".carry1", ".whl", ".gl", ".gpu"] and runs `bash benchmarks/gpu_runs.sh` (the install);
-# call 2, on the same warm machine, carries [".carry2", ".gpu"] and runs `bash benchmarks/gpu_runs.sh warp STAGE...`.
+# Then the two calls of gpu_runs.sh's Carry notes (call 1 .carry1 .whl .gl .gpu, call 2 .carry2 .gpu).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${1:-.venv/bin/python}

@@ -24,9 +24,10 @@
 #   cache     Warp's kernel cache (~/.cache/warp) as $OUT/warp_cache.tar.xz, and the sizes of it and of JAX's
 #             cache in $OUT/cache_sizes.txt: run it last in a call after a sweep; carried back next session in
 #             .warpcache/ it is unpacked before the install and any stage (a call carrying .warpcache alone may run
-#             `bash benchmarks/gpu_runs.sh`: it unpacks, then stops at the missing .whl), so a fresh machine skips
-#             Warp's kernel compile (204 s a process on 2026-12-20) if the tarball fits a carry (the two warp
-#             calls leave about 1 MB each of the 64 MiB, so it needs a call, or a smaller .carry1, of its own)
+#             `bash benchmarks/gpu_runs.sh`: it unpacks, then on a fresh machine stops at the missing .whl), so a
+#             fresh machine skips Warp's kernel compile (204 s a process on 2026-12-20) if the tarball fits a carry
+#             (the two warp calls leave about 1 MB each of the 64 MiB, so it needs a call, or a smaller .carry1, of
+#             its own)
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
@@ -144,12 +145,13 @@ for stage in "$@"; do
     bench)
       python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
-    mppi)  # no MJX, no Warp: a call with .whl .gpu .gl only. MPPI_SAMPLES="500 1000": latency at those K only
-      # (skips the batch runs; how the 2026-12-20 H200 rows were made)
-      python3 benchmarks/mppi.py --full ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --out "$OUT" 2>&1 \
-        | tail -12  # DBPF's controller settings: mppi_dbpf.json
-      python3 benchmarks/mppi.py --full ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --config storm --out "$OUT" 2>&1 \
-        | tail -12 ;;  # the earlier rows' settings: mppi.json
+    mppi)  # no MJX, no Warp: a call with .whl .gpu .gl only. DBPF's controller settings (mppi_dbpf.json), then
+      # the earlier rows' (mppi.json); MPPI_SAMPLES="500 1000": latency at those K only, no batch runs (how the
+      # 2026-12-20 H200 rows were made)
+      for config in dbpf storm; do
+        python3 benchmarks/mppi.py --full --config $config ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --out "$OUT" 2>&1 \
+          | tail -12
+      done ;;
     ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call). AB_VARIANTS="v1;v2;..."
       # runs each variant in its own process at once (AB_ARGS then holds only the rest, e.g. "--config table1"),
       # so their compiles and batches overlap on the GPU, and joins their files into agent_ab_merged.json

@@ -3,17 +3,16 @@
 # with the tree): the wheel's files without warp/bin/warp-clang.so (Warp's LLVM CPU compiler, 69 MB, optional in
 # warp's runtime and never loaded for CUDA kernels) and without warp/examples, as one xz tarball (84 MB) split into
 # .carry1 and .carry2, sized so that call 1 (.carry1 .whl .gl .gpu and the tree) and call 2 (.carry2 .gpu and the
-# tree) each fit the carry limit with the same room to spare. Build .whl, .gl and .gpu first (gpu_carry.sh does).
-# Call 1 runs `bash benchmarks/gpu_runs.sh [STAGE...]` (it installs .whl and copies .carry1 to /tmp/parts; any
-# stage that needs no Warp, e.g. mppi, can run there); call 2, on the same warm machine, runs
-# `bash benchmarks/gpu_runs.sh warp STAGE...` (no .whl: it keeps call 1's install, and joins the parts).
+# tree) each fit the carry limit with the same room to spare. Build .whl, .gl and .gpu first (gpu_carry.sh does);
+# what the two calls run: gpu_runs.sh's Carry notes.
 #   benchmarks/warp_carry.sh .whl-big/warp_lang-1.18.0-py3-none-manylinux_2_28_x86_64.whl
 # Rerun it when the tree or .gpu has grown (a database copied into .gpu/results to resume): it prints the room left.
 set -euo pipefail
 whl=$1
 limit=$((64 * 1024 * 1024))
-bytes() { find "$@" -type f -print0 2>/dev/null | du --files0-from=- -cb | tail -1 | cut -f1; }
-tree=$(git ls-files -z | du --files0-from=- -cb | tail -1 | cut -f1)
+sum_bytes() { du --files0-from=- -cb | tail -1 | cut -f1; }  # of the NUL-separated files on stdin
+bytes() { find "$@" -type f -print0 2>/dev/null | sum_bytes; }
+tree=$(git ls-files -z | sum_bytes)
 call1=$((tree + $(bytes .whl .gl .gpu)))  # without .carry1
 call2=$((tree + $(bytes .gpu)))           # without .carry2
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
