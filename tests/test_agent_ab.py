@@ -43,7 +43,8 @@ def _db_of(path, cfg, cell, outcomes, seed_shift=0):
     """A sweep database holding trials 0.. of `cell` (method dbpf) with these outcomes."""
     from dbpf_jax.results import ResultStore
 
-    rows = [dict(sweep=cfg.name, cell=cell.key, method="dbpf", trial=t, seed=cfg.trial_seed(cell, "dbpf", t) + seed_shift,
+    rows = [dict(sweep=cfg.name, cell=cell.key, method="dbpf", trial=t,
+                 seed=cfg.trial_seed(cell, "dbpf", t) + seed_shift,
                  bin=cell.bin, objects=cell.objects, arrangement=cell.arrangement, motion=cell.motion,
                  speed=json.dumps(cell.speed), success=int(ok), total_time=5.0 if ok else None, collision=0,
                  failure="" if ok else "no_contact", picked_object=0 if ok else None, unstable=0,

@@ -120,7 +120,8 @@ def test_a_resumed_sweep_with_other_settings_is_refused(tmp_path):
     run_sweep(cfg, db, WithSettings(a), batch=2, backend="test", device="cpu", progress=False, max_trials=2)
     with ResultStore(db) as s:
         assert s.last_settings(cfg.name) == a
-    with pytest.raises(ValueError, match=r"\(agent\.task\.shift_needs_loss: True -> False\); allowed: the same settings"):
+    changed = r"\(agent\.task\.shift_needs_loss: True -> False\); allowed: the same settings"
+    with pytest.raises(ValueError, match=changed):
         run_sweep(cfg, db, WithSettings(b), batch=2, backend="test", device="cpu", progress=False)
     with ResultStore(db) as s:
         assert len(s.rows(cfg.name)) == 2  # nothing was added
