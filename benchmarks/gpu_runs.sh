@@ -54,6 +54,11 @@
 # nvidia-h200 (180 s each) and three naming nvidia-h100-x1 (90 s; 15 s inside a none_now window) got no machine
 # and spent 1,636 s of the 1,800; below ~700 s left the large Table III call no longer fits, so spend the last
 # tries on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install: 253 s on an H200).
+# The third 2026-12-20 session (08:18-10:35) went the same way: 15 calls, none got a machine; ten naming
+# nvidia-h100-x1 (90 s each, the last answered "too little device-machine time is left" at 254 s left and still
+# charged), three naming nvidia-h200 (180 s), one with no kind (181 s), one inside a neighbour's none_now window
+# (15 s): 1,636 s. An nvidia-h200 call right after an nvidia-h100-x1 refusal still cost 180 s (it tried the H100
+# again), so alternating kinds buys nothing; below ~270 s no start is granted.
 # A call that names kind nvidia-h100-x1 tries only an H100, so a refused start costs 90 s, not 180 s (the H100
 # try, then the H200 try); in a none_now window such a call costs 15 s (2026-12-17).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
