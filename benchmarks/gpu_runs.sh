@@ -48,19 +48,13 @@
 # table3 batches of 400 ended together in 375 s (setup with Warp's compile 140 s, XLA compile 41 s, each in both
 # processes at once), about 460 s one after the other; the GPU ran 8,080 episode-ticks/s for the two together. On a
 # warm machine (Warp's kernels cached) the same pair of batches took 205 s, and one table2 batch of 300 160 s
-# (2026-12-14). A refused start cost 180-195 s of device
-# time each, three times in one session: ask `status` and wait out its none_now line rather than retrying. On
-# 2026-12-20 (second session) waiting out every none_now window did not help: in 100 minutes seven calls naming
-# nvidia-h200 (180 s each) and three naming nvidia-h100-x1 (90 s; 15 s inside a none_now window) got no machine
-# and spent 1,636 s of the 1,800; below ~700 s left the large Table III call no longer fits, so spend the last
-# tries on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install: 253 s on an H200).
-# The third 2026-12-20 session (08:18-10:35) went the same way: 15 calls, none got a machine; ten naming
-# nvidia-h100-x1 (90 s each, the last answered "too little device-machine time is left" at 254 s left and still
-# charged), three naming nvidia-h200 (180 s), one with no kind (181 s), one inside a neighbour's none_now window
-# (15 s): 1,636 s. An nvidia-h200 call right after an nvidia-h100-x1 refusal still cost 180 s (it tried the H100
-# again), so alternating kinds buys nothing; below ~270 s no start is granted.
-# A call that names kind nvidia-h100-x1 tries only an H100, so a refused start costs 90 s, not 180 s (the H100
-# try, then the H200 try); in a none_now window such a call costs 15 s (2026-12-17).
+# (2026-12-14). Refused starts: a call naming nvidia-h100-x1 tries only an H100 and a refusal costs 90 s; one naming
+# nvidia-h200 (or no kind) tries the H100, then the H200, 180 s, even right after an H100 refusal, so switching
+# kinds buys nothing; inside a none_now window a call costs 15 s and asks for nothing; below ~270 s left no start is
+# granted and the refusal is still charged 90 s. Waiting out each none_now window is all one can do: on 2026-12-20
+# two whole sessions (10 and 15 calls about ten minutes apart) got no machine and spent 1,636 s each. Plan to the
+# budget left: the large Table III call needs ~700 s; below that spend the tries on a short stage
+# (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install: 253 s on an H200).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
