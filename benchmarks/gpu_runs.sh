@@ -53,7 +53,7 @@
 # 13:20 and 90 s at 15:24 on 2026-12-20), so switching kinds buys little; inside a none_now window a call costs 15 s
 # and asks for nothing; below ~270 s left (for nvidia-h200, already at 329 s) no start is granted and the refusal is
 # still charged 90 s. Waiting out each none_now window is all one can do: on 2026-12-20 four whole sessions (10, 15,
-# 21 and 16 calls about ten minutes apart) got no machine and spent 1,636, 1,636, 1,561 and 1,231 s; a call naming no
+# 21 and 21 calls about ten minutes apart) got no machine and spent 1,636, 1,636, 1,561 and 1,546 s; a call naming no
 # kind tried both and cost 180 s. Neighbours' none_now windows often open just as one's own ends: read `status`
 # (it shows only the default kind's window) and expect a 15 s answer. Plan to the budget left:
 # the large Table III call needs ~700 s; below that spend the tries on a short stage (MPPI_SAMPLES="500 1000"
