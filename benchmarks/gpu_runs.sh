@@ -49,14 +49,14 @@
 # processes at once), about 460 s one after the other; the GPU ran 8,080 episode-ticks/s for the two together. On a
 # warm machine (Warp's kernels cached) the same pair of batches took 205 s, and one table2 batch of 300 160 s
 # (2026-12-14). Refused starts: a call naming nvidia-h100-x1 tries only an H100 and a refusal costs 90 s; one naming
-# nvidia-h200 costs 90-180 s (about half of its 2026-12-20 refusals 180 s), one naming no kind 90-180 s (it asks
-# for the kind `status` names, at times the other too), so switching kinds buys little; inside a none_now window
-# (often a neighbouring session's, opened just as one's own ends; `status` shows only the default kind's) a call
-# costs 15 s and asks for nothing; at 329 s left or below no start is granted (either kind, 2026-12-20) and the
-# refusal is still charged 90 s. Waiting out each none_now window is all one can do: on 2026-12-20 five whole
-# sessions (10, 15, 21, 21 and 22 calls about ten minutes apart) got no machine and spent 1,636, 1,636, 1,561,
-# 1,546 and 1,561 s. Plan to the budget left: the large Table III call needs ~700 s; below that spend the tries
-# on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install: 253 s on an H200).
+# nvidia-h200 costs 90 or 180 s, one naming no kind 90-180 s (it asks for the kind `status` names, at times the
+# other too), so switching kinds buys little; inside a none_now window (often a neighbouring session's, opened just
+# as one's own ends; `status` shows only the default kind's) a call costs 15 s and asks for nothing; at 329 s left
+# or below no start is granted (either kind, 2026-12-20) and the refusal is still charged 90 s. Waiting out each
+# none_now window is all one can do: five whole sessions on 2026-12-20 got no machine (their calls and the device
+# time spent are counted once, in benchmarks/README.md, "Neat as the paper describes it"). Plan to the budget left:
+# the large Table III call needs ~700 s; below that spend the tries on a short stage (MPPI_SAMPLES="500 1000"
+# gpu_runs.sh mppi, with the install: 253 s on an H200).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
