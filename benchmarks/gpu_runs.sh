@@ -53,7 +53,7 @@
 # other too), so switching kinds buys little; inside a none_now window (often a neighbouring session's, opened just
 # as one's own ends; `status` shows only the default kind's) a call costs 15 s and asks for nothing; at 329 s left
 # or below no start is granted (either kind, 2026-12-20) and the refusal is still charged 90 s. Waiting out each
-# none_now window is all one can do: five whole sessions on 2026-12-20 got no machine (their calls and the device
+# none_now window is all one can do: six whole sessions on 2026-12-20 got no machine (their calls and the device
 # time spent are counted once, in benchmarks/README.md, "Neat as the paper describes it"). Plan to the budget left:
 # the large Table III call needs ~700 s; below that spend the tries on a short stage (MPPI_SAMPLES="500 1000"
 # gpu_runs.sh mppi, with the install: 253 s on an H200).
