@@ -50,10 +50,11 @@
 # warm machine (Warp's kernels cached) the same pair of batches took 205 s, and one table2 batch of 300 160 s
 # (2026-12-14). Refused starts: a call naming nvidia-h100-x1 tries only an H100 and a refusal costs 90 s; one naming
 # nvidia-h200 costs 90 or 180 s, one naming no kind 90-180 s (it asks for the kind `status` names, at times the
-# other too), so switching kinds buys little; inside a none_now window (often a neighbouring session's, opened just
-# as one's own ends; `status` shows only the default kind's) a call costs 15 s and asks for nothing; at 329 s left
-# or below no start is granted (either kind, 2026-12-20) and the refusal is still charged 90 s. Waiting out each
-# none_now window is all one can do: six whole sessions on 2026-12-20 got no machine (their calls and the device
+# other too); inside a none_now window (often a neighbouring session's, opened just as one's own ends; each kind
+# has its own, `status` shows only the default kind's) a call costs 15 s and asks for nothing, so naming the other
+# kind as each window ends gives about two tries per ten minutes; at 329 s left or below no start is granted
+# (either kind, 2026-12-20) and the refusal is still charged 90 s. Waiting out the none_now windows is all one can
+# do: on 2026-12-20 the sessions from 01:50 and the six after 04:28 got no machine (their calls and the device
 # time spent are counted once, in benchmarks/README.md, "Neat as the paper describes it"). Plan to the budget left:
 # the large Table III call needs ~700 s; below that spend the tries on a short stage (MPPI_SAMPLES="500 1000"
 # gpu_runs.sh mppi, with the install: 253 s on an H200).
