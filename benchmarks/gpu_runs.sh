@@ -54,10 +54,10 @@
 # has its own, `status` shows only the default kind's) a call costs 15 s and asks for nothing, so naming the other
 # kind as each window ends gives about two tries per ten minutes; at 329 s left or below no start is granted
 # (either kind, 2026-12-20) and the refusal is still charged 90 s. Waiting out the none_now windows is all one can
-# do: the sessions from 01:50 and the six after 04:28 on 2026-12-20, and the one from 00:22 on 2026-12-21, got no
-# machine (their calls and the device time spent are counted once, in benchmarks/README.md, "Neat as the paper
-# describes it"). Plan to the budget left: the large Table III call needs ~700 s; below that spend the tries on a
-# short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install: 253 s on an H200).
+# do: whole sessions have got no machine (which, their calls and the device time spent are counted in one place,
+# benchmarks/README.md, "Neat as the paper describes it"). Plan to the budget left: the large Table III call needs
+# ~700 s; below that spend the tries on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install:
+# 253 s on an H200).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
