@@ -57,7 +57,7 @@
 # do: whole sessions have got no machine (which, their calls and the device time spent are counted in one place,
 # benchmarks/README.md, "Neat as the paper describes it"). Plan to the budget left: the large Table III call needs
 # ~700 s; below that spend the tries on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install:
-# 253 s on an H200).
+# 253 s on an H200, 242 s on an H100; on 2026-12-21 a call naming nvidia-h200 with 404 s left got an H100).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
