@@ -27,7 +27,7 @@
 #             `bash benchmarks/gpu_runs.sh`: it unpacks, then on a fresh machine stops at the missing .whl), so a
 #             fresh machine skips Warp's kernel compile (204 s a process on 2026-12-20) if the tarball fits a carry
 #             (the two warp calls leave about 1 MB each of the 64 MiB, so it needs a call, or a smaller .carry1, of
-#             its own)
+#             its own). First run 2026-12-21 on a warm H100 after three sweeps: 52 MB of cache, a 15.2 MB tarball, 24 s
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
@@ -55,8 +55,10 @@
 # kind as each window ends gives about two tries per ten minutes; at 329 s left or below no start is granted
 # (either kind, 2026-12-20) and the refusal is still charged 90 s. Waiting out the none_now windows is all one can
 # do: whole sessions have got no machine (which, their calls and the device time spent are counted in one place,
-# benchmarks/README.md, "Neat as the paper describes it"). Plan to the budget left: the large Table III call needs
-# ~700 s; below that spend the tries on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install:
+# benchmarks/README.md, "Neat as the paper describes it"). Plan to the budget left: Tables I-III are complete
+# (2026-12-21); a fresh H100 then ran two table3 batches of 400 in 412-414 s (setup 130 s with Warp's compile), and
+# the warm machine Table I's 100 in 168 s and Table II's 900 (SHARDS=2, batches of 300) in 399 s; with little budget
+# left spend the tries on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install:
 # 253 s on an H200, 242 s on an H100; on 2026-12-21 a call naming nvidia-h200 with 404 s left got an H100).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
