@@ -79,7 +79,9 @@
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
-export MUJOCO_GL=egl PYTHONUNBUFFERED=1 XLA_FLAGS=--xla_gpu_triton_gemm_any=true
+# EXTRA_XLA_FLAGS appends to XLA's flags (e.g. "--xla_gpu_enable_command_buffer=" turns XLA's CUDA graphs off, to
+# see whether the MPPI step's launches are what its p99 is made of; mppi.py records XLA_FLAGS in its JSON)
+export MUJOCO_GL=egl PYTHONUNBUFFERED=1 XLA_FLAGS="--xla_gpu_triton_gemm_any=true ${EXTRA_XLA_FLAGS:-}"
 cache_home=$HOME/.cache  # Warp keeps its kernel cache in $cache_home/warp
 if [ -f .warpcache/warp_cache.tar.xz ] && [ ! -e /tmp/.dbpf_warpcache ]; then  # once a machine (see the cache stage)
   mkdir -p "$cache_home" && tar -C "$cache_home" -xJf .warpcache/warp_cache.tar.xz && touch /tmp/.dbpf_warpcache \

@@ -135,7 +135,8 @@ def main():
     device = str(jax.devices()[0].device_kind if hasattr(jax.devices()[0], "device_kind") else jax.devices()[0])
     timed = controller_config(500)  # the settings every step below runs, at K = 500
     res = {"device": device, "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
-           "load_avg_start": os.getloadavg()[0], "config": args.config, "controller": repr(timed),
+           "load_avg_start": os.getloadavg()[0], "xla_flags": os.environ.get("XLA_FLAGS", ""), "config": args.config,
+           "controller": repr(timed),
            "lateral": weights().pose_lateral is not None, "task_noise": timed.task_noise, "latency": [],
            "throughput": []}
     lat_ks = tuple(args.samples) if args.samples else ((500, 256, 128, 64) if not args.full else (500, 1000))
