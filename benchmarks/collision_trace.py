@@ -13,6 +13,9 @@ same boxes, with the camera, tool and cup as they are: `min_mesh_dist_mm` and th
 below zero, both while the trial is running (before its first contact or its success).
 
     python benchmarks/collision_trace.py --config table2 --cell 5 --trials 9,76,2,12 --out benchmarks/results/cpu
+
+`--variant` runs the trials under agent_ab.py's controller overrides (e.g. `grasp_clearance=0.02`), to see whether a
+change removes a traced contact.
 """
 import argparse
 import json
@@ -28,6 +31,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     _track.add_args(ap)
     ap.add_argument("--out", required=True, help="folder for collision_trace_cpu.json")
+    ap.add_argument("--variant", default="base",
+                    help="controller overrides as in agent_ab.py (e.g. grasp_clearance=0.02); the file name gains them")
     a = ap.parse_args(argv)
 
     import jax
@@ -36,7 +41,7 @@ def main(argv=None) -> int:
 
     from dbpf_jax import robot, sim, sim_cpu, task
 
-    cfg, cell, trials, ep = _track.episodes(a)
+    cfg, cell, trials, ep = _track.episodes(a, a.variant)
     p = ep.env.params
     rg, bg = np.array(p.ids["robot_geoms"]), np.array(p.ids["bin_geoms"])
     distances = jax.jit(lambda gx, gm: sim.robot_env_distances(p, gx, gm))  # (robot capsules, boxes)
@@ -84,10 +89,11 @@ def main(argv=None) -> int:
         print(json.dumps(rows[-1]), flush=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    result = dict(config=a.config, cell=cell.key, method=a.method, backend="cpu", device="cpu",
+    result = dict(config=a.config, cell=cell.key, method=a.method, variant=a.variant, backend="cpu", device="cpu",
                   wall_s=round(time.perf_counter() - t0, 1), trials=rows)
-    (out / "collision_trace_cpu.json").write_text(json.dumps(result, indent=1))
-    print(f"wrote {out / 'collision_trace_cpu.json'}")
+    name = f"collision_trace{_track.variant_tag(a.variant)}_cpu.json"
+    (out / name).write_text(json.dumps(result, indent=1))
+    print(f"wrote {out / name}")
     return 0
 
 
