@@ -30,7 +30,7 @@ import _track
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     _track.add_args(ap)
-    ap.add_argument("--out", required=True, help="folder for collision_trace_cpu.json")
+    ap.add_argument("--out", required=True, help="folder for collision_trace[_VARIANT]_cpu.json")
     ap.add_argument("--variant", default="base",
                     help="controller overrides as in agent_ab.py (e.g. grasp_clearance=0.02); the file name gains them")
     a = ap.parse_args(argv)
