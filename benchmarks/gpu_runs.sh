@@ -153,8 +153,8 @@ for stage in "$@"; do
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
     mppi)  # no MJX, no Warp: a call with .whl .gpu .gl only. DBPF's controller settings (mppi_dbpf.json), then
       # the earlier rows' (mppi.json); MPPI_SAMPLES="500 1000": latency at those K only, no batch runs (how the
-      # 2026-12-20 H200 rows were made)
-      for config in dbpf storm; do
+      # 2026-12-20 H200 rows were made); MPPI_CONFIGS="dbpf": that config alone
+      for config in ${MPPI_CONFIGS:-dbpf storm}; do
         python3 benchmarks/mppi.py --full --config $config ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --out "$OUT" 2>&1 \
           | tail -12
       done ;;
