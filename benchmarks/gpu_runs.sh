@@ -148,9 +148,12 @@ for stage in "$@"; do
     table3)
       sweep table3 "${TABLE3_STEM:-table3_gpu}" ${BINS:+--bins $BINS} ${ARRANGEMENTS:+--arrangements $ARRANGEMENTS} \
         ${SWEEP_ARGS:-} ;;
-    bench)
-      python3 benchmarks/closed_loop.py --full --batches 256 1024 4096 --out "$OUT" 2>&1 | tail -20
-      python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" 2>&1 | tail -20 ;;
+    bench)  # rows to $OUT/bench.log as they are measured (on 2026-12-21 a call cut at 450 s by its limit, with the
+      # output piped through tail, brought back nothing); BENCH_BATCHES, default "256 1024 4096"
+      python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${BENCH_BATCHES:-256 1024 4096} \
+        --out "$OUT" > "$OUT/bench.log" 2>&1
+      python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --out "$OUT" >> "$OUT/bench.log" 2>&1
+      grep -E '^\{|^wrote|Error' "$OUT/bench.log" | tail -20 ;;
     mppi)  # no MJX, no Warp: a call with .whl .gpu .gl only. DBPF's controller settings (mppi_dbpf.json), then
       # the earlier rows' (mppi.json); MPPI_SAMPLES="500 1000": latency at those K only, no batch runs (how the
       # 2026-12-20 H200 rows were made); MPPI_CONFIGS="dbpf": that config alone

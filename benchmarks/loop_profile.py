@@ -3,7 +3,9 @@ controller step with and without a depth frame (perception + TAMN selection vs K
 
 Each part is the vmapped function `loop_mjx` runs, jitted alone over a batch of episodes at a reset state, timed
 with benchmarks/_timing.timed (compile apart, blocked on the outputs). The per-tick share weighs each part by its
-rate: env and controller every tick (50 Hz), marker 30 Hz, depth and perception 10 Hz.
+rate: env and controller every tick (50 Hz), marker 30 Hz, depth and perception 10 Hz. The robot-environment contact
+check inside the env step (sim.robot_env_distances on the arm links' mesh points) is timed alone as well, as a row
+with `within` set, not added to the tick.
 
     python benchmarks/loop_profile.py --out DIR                 # CPU: batch 2, fast preset, 1 object
     python benchmarks/loop_profile.py --out DIR --full          # GPU: batch 500, full preset, 11 objects
@@ -60,6 +62,7 @@ def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
                         attached=jnp.zeros(B, bool), depth=img, marker=jnp.tile(jnp.array([0.0, -0.5, 0.0]), (B, 1)),
                         has_marker=jnp.ones(B, bool))
     step = jax.jit(jax.vmap(ep.step, in_axes=(0, 0, 0, None)))
+    contact = jax.jit(jax.vmap(lambda s: sim.robot_env_distances(p, s.data.geom_xpos, s.data.geom_xmat)))
     parts = {
         "env step (5 physics steps)": (env_step, (es, cmd), 1.0),
         "marker line of sight": (marker, (es,), 30.0 / 50.0),
@@ -68,6 +71,9 @@ def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
         "controller, depth frame (perception + TAMN)": (step, (astate, obs, abl, jnp.asarray(True)),
                                                         1.0 / cfg.depth_every),
     }
+    # inside a part, timed alone (not added to the tick): the robot-environment contact check sim.step runs once a
+    # tick on the arm links' mesh points (sim.robot_env_distances), the part of the env step that is not physics
+    inner = {"robot-env contact check (inside env step)": (contact, (es,), "env step (5 physics steps)")}
     rows = []
     for name, (f, args, rate) in parts.items():
         c, med, best = timed(f, *args, reps=reps)
@@ -77,6 +83,10 @@ def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
     total = sum(r["per_tick_ms"] for r in rows)
     for r in rows:
         r["share"] = r["per_tick_ms"] / total
+    for name, (f, args, within) in inner.items():
+        c, med, best = timed(f, *args, reps=reps)
+        rows.append(dict(part=name, within=within, compile_s=c, median_ms=1e3 * med, min_ms=1e3 * best))
+        print(json.dumps(rows[-1]), flush=True)
     return dict(batch=B, device=jax.devices()[0].device_kind, platform=platform.node(), rows=rows,
                 per_tick_ms=total, episode_ticks_per_s=B / (total / 1e3))
 
