@@ -119,14 +119,15 @@ class Params:
     box_c: jax.Array  # (S, 3) static obstacle centres
     box_h: jax.Array  # (S, 3)
     box_R: jax.Array  # (S, 3, 3)
-    link_pts: jax.Array  # (P, 3) points on the arm links' collision meshes, each in its link capsule's geom frame
-    link_seg: jax.Array  # (P,) int32: which of ids["robot_geoms"][:7] (links 1-7) each point belongs to
+    link_pts: jax.Array  # (P, 3) points on the arm links' collision meshes, each in its link capsule's geom frame,
+    #   link by link (links 1-7 = ids["robot_geoms"][:7]): link k's are link_pts[link_ends[k - 1]:link_ends[k]]
     kp: jax.Array  # (7,)
     kv: jax.Array  # (7,)
     q_min: jax.Array  # (7,)
     q_max: jax.Array  # (7,)
     ids: dict = flax.struct.field(pytree_node=False)
     cfg: EnvConfig = flax.struct.field(pytree_node=False)
+    link_ends: tuple = flax.struct.field(pytree_node=False)  # (7,) ints: where each link's points end in link_pts
     substeps: int = flax.struct.field(pytree_node=False, default=5)
     dt: float = flax.struct.field(pytree_node=False, default=0.004)
     # MJX impl="warp" only: the MjModel that mjx.make_data allocates from
@@ -178,18 +179,18 @@ def is_warp(p: Params) -> bool:
 MESH_SPACING = 0.008  # m, sample spacing on the links' collision meshes for the contact check (robot_env_distances)
 
 
-def _link_points(sc: scene.Scene) -> tuple[np.ndarray, np.ndarray]:
+def _link_points(sc: scene.Scene) -> tuple[np.ndarray, tuple[int, ...]]:
     """Points on the collision meshes of arm links 1-7 (robot.mesh_surface_points, MESH_SPACING), moved from each
-    link's frame into the frame of its capsule geom (the geom robot_env_distances is given poses of)."""
+    link's frame into the frame of its capsule geom (the geom robot_env_distances is given poses of), link after
+    link; and where each link's points end (Params.link_ends)."""
     m = sc.model
-    pts, seg = [], []
-    for k, (name, g) in enumerate(zip(robot.ARM_LINKS[1:8], np.asarray(sc.ids["robot_geoms"])[:7])):
+    pts = []
+    for name, g in zip(robot.ARM_LINKS[1:8], np.asarray(sc.ids["robot_geoms"])[:7]):
         R = np.zeros(9)
         mujoco.mju_quat2Mat(R, m.geom_quat[g])
         v = robot.mesh_surface_points(name, MESH_SPACING)
         pts.append((v - m.geom_pos[g]) @ R.reshape(3, 3))  # body -> geom frame: R^T (v - pos)
-        seg.append(np.full(len(v), k))
-    return np.concatenate(pts), np.concatenate(seg)
+    return np.concatenate(pts), tuple(int(e) for e in np.cumsum([len(v) for v in pts]))
 
 
 def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Params:
@@ -198,7 +199,7 @@ def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Param
     ph = s.physics
     urdf = robot.parse_urdf(robot.description_dir() / "urdf" / "panda.urdf")
     motion, speed = motion_arrays(s.motion, s.speed)
-    link_pts, link_seg = _link_points(sc)
+    link_pts, link_ends = _link_points(sc)
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return Params(
         mx=mjx_model(sc) if mx is None else mx, layouts=f(sc.layouts),
@@ -207,7 +208,7 @@ def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Param
         obj_radius=f([np.linalg.norm(o["half"]) for o in sc.objects]),
         obj_size=f(sc.model.geom_size[sc.ids["obj_geom"]]), cup_radius=f(sc.model.geom_size[sc.ids["cup_geom"], 0]),
         box_c=f(info["static_centres"]), box_h=f(info["static_half"]), box_R=f(info["static_rot"]),
-        link_pts=f(link_pts), link_seg=jnp.asarray(link_seg, jnp.int32),
+        link_pts=f(link_pts), link_ends=link_ends,
         kp=f(ph.kp), kv=f(ph.kv), q_min=f(urdf["q_min"]), q_max=f(urdf["q_max"]),
         ids=_static_ids(sc.ids), cfg=cfg, substeps=ph.substeps, dt=ph.dt)
 
@@ -314,10 +315,12 @@ def robot_env_distances(p: Params, geom_xpos, geom_xmat) -> jax.Array:
     a = geom_xpos[tg] - axis * half_len[:, None]
     b = geom_xpos[tg] + axis * half_len[:, None]
     d_tool = capsule_box_distance(a, b, size[:, 0], c, R, h)
-    lg = rg[:7]
-    x = jnp.einsum("pij,pj->pi", geom_xmat[lg][p.link_seg], p.link_pts) + geom_xpos[lg][p.link_seg]  # (P, 3)
+    # each link's points by a static slice: no per-point gather of the link's pose, and no segment_min, which
+    # lowers to a scatter-min (here ~3,900 updates into each link-box pair)
+    spans = list(zip((0, *p.link_ends[:-1]), p.link_ends))
+    x = jnp.concatenate([p.link_pts[a:b] @ geom_xmat[g].T + geom_xpos[g] for g, (a, b) in zip(rg[:7], spans)])
     d_pts = jax.vmap(lambda c, R, h: box_sdf(x, c, R, h), out_axes=1)(c, R, h)  # (P, B)
-    d_links = jax.ops.segment_min(d_pts, p.link_seg, num_segments=7, indices_are_sorted=True)
+    d_links = jnp.stack([d_pts[a:b].min(axis=0) for a, b in spans])
     return jnp.concatenate([d_links, d_tool])
 
 
