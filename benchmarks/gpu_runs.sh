@@ -25,9 +25,11 @@
 #             cache in $OUT/cache_sizes.txt: run it last in a call after a sweep; carried back next session in
 #             .warpcache/ it is unpacked before the install and any stage (a call carrying .warpcache alone may run
 #             `bash benchmarks/gpu_runs.sh`: it unpacks, then on a fresh machine stops at the missing .whl), so a
-#             fresh machine skips Warp's kernel compile (204 s a process on 2026-12-20) if the tarball fits a carry
-#             (the two warp calls leave about 1 MB each of the 64 MiB, so it needs a call, or a smaller .carry1, of
-#             its own). First run 2026-12-21 on a warm H100 after three sweeps: 52 MB of cache, a 15.2 MB tarball, 24 s
+#             fresh machine skips Warp's kernel compile (204 s a process on 2026-12-20). Made 2026-12-21 on a warm
+#             H100 after three sweeps: 52 MB of cache, a 15.2 MB tarball, 24 s. Used the same day on a fresh H200 in
+#             three calls: [".warpcache", ".whl", ".gl", ".gpu"] (the install; the mppi stage may follow),
+#             [".carry1", ".gpu"] (2 s: it only copies the part), [".carry2", ".gpu"] with `warp STAGE...`: the
+#             first Warp processes' setup took 40 s, against 130-204 s on fresh machines without it
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
