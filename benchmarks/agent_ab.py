@@ -132,8 +132,9 @@ def merge(paths: list[str], out: str, against: str | None = None) -> Path:
 
 def pool(specs: list[str]) -> dict:
     """Paired trials of several A/B files pooled: each spec is FILE or FILE:REF:NEW (variant indices, default 0:1;
-    NEW is compared against REF trial by trial). Picks, discordant pairs and their exact McNemar p; over the trials
-    both picked, the mean total time of each and how many NEW picked sooner, with an exact two-sided sign test."""
+    NEW is compared against REF trial by trial). Picks, discordant pairs and their exact McNemar p; the same for
+    the trials that touched the bin (`collided`; pooled over the files that record it); over the trials both
+    picked, the mean total time of each and how many NEW picked sooner, with an exact two-sided sign test."""
     parsed = []
     for spec in specs:
         path, *ix = spec.split(":")
@@ -142,7 +143,7 @@ def pool(specs: list[str]) -> dict:
         parsed.append((path, *((int(x) for x in ix) if ix else (0, 1))))
     if len({Path(path).resolve() for path, _, _ in parsed}) < len(parsed):
         raise SystemExit("--pool: a file is named twice; allowed each file once (its trials would count twice)")
-    rows, ref_ok, new_ok, tt = [], [], [], []
+    rows, ref_ok, new_ok, tt, ref_hit, new_hit = [], [], [], [], [], []
     for path, i, j in parsed:
         r = json.loads(Path(path).read_text())
         if max(i, j) >= len(r["variants"]):
@@ -152,15 +153,27 @@ def pool(specs: list[str]) -> dict:
             raise SystemExit(f"--pool: {path}: variants {i} and {j} ran different numbers of trials")
         both = [(x, y) for x, y in zip(a.get("total_times") or [], b.get("total_times") or [])
                 if x is not None and y is not None]
+        touch = {}
+        if "collided" in a and "collided" in b:
+            touch = _touches(a["collided"], b["collided"])
+            ref_hit += a["collided"]
+            new_hit += b["collided"]
         rows.append(dict(file=path, cell=r["cell"], ref=a["variant"], new=b["variant"], trials=len(a["outcomes"]),
                          ref_picked=sum(a["outcomes"]), new_picked=sum(b["outcomes"]),
-                         **versus(a["outcomes"], b["outcomes"]), **_tt(both)))
+                         **versus(a["outcomes"], b["outcomes"]), **_tt(both), **touch))
         ref_ok += a["outcomes"]
         new_ok += b["outcomes"]
         tt += both
     total = dict(trials=len(ref_ok), ref_picked=sum(ref_ok), new_picked=sum(new_ok), **versus(ref_ok, new_ok),
-                 **_tt(tt))
+                 **_tt(tt), **(_touches(ref_hit, new_hit) if ref_hit else {}))
     return dict(cells=rows, pooled=total)
+
+
+def _touches(ref: list[bool], new: list[bool]) -> dict:
+    """Trials that touched the bin under each variant, the discordant pairs and their exact McNemar p."""
+    v = versus(ref, new)
+    return dict(touch_trials=len(ref), ref_touched=sum(ref), new_touched=sum(new), touch_ref_only=v["first_only"],
+                touch_new_only=v["this_only"], touch_p=v["mcnemar_p"])
 
 
 def _tt(both: list[tuple[float, float]]) -> dict:
@@ -176,13 +189,16 @@ def _tt(both: list[tuple[float, float]]) -> dict:
 
 def _pool_markdown(res: dict) -> str:
     lines = ["| cell | ref picked | new picked (ref only / new only) | McNemar p | TT ref -> new (s), both picked "
-             "| sooner | sign p |", "| --- | --- | --- | --- | --- | --- | --- |"]
+             "| sooner | sign p | touched ref -> new (ref only / new only), McNemar p |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in res["cells"] + [dict(res["pooled"], cell="**pooled**")]:
         tt = (f"{r['tt_ref']:.2f} -> {r['tt_new']:.2f} ({r['both_picked']})" if r.get("both_picked") else "-")
         so = f"{r['sooner']} of {r['both_picked']}" if r.get("both_picked") else "-"
         sp = f"{r['sign_p']:.2g}" if r.get("both_picked") else "-"
+        hit = (f"{r['ref_touched']} -> {r['new_touched']} ({r['touch_ref_only']} / {r['touch_new_only']}), "
+               f"{r['touch_p']:.2g}" if "touch_trials" in r else "-")
         lines.append(f"| {r['cell']} | {r['ref_picked']} / {r['trials']} | {r['new_picked']} ({r['first_only']} / "
-                     f"{r['this_only']}) | {r['mcnemar_p']:.2g} | {tt} | {so} | {sp} |")
+                     f"{r['this_only']}) | {r['mcnemar_p']:.2g} | {tt} | {so} | {sp} | {hit} |")
     return "\n".join(lines)
 
 

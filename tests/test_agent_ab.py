@@ -82,12 +82,15 @@ def test_against_refuses_missing_trials_and_other_seeds(tmp_path):
 def test_pool_pairs_trials_across_files_and_counts_by_hand(tmp_path):
     """Two cells pooled (the second with its variants 0 and 2): picks, discordant pairs, the total times of the
     trials both picked, and the sign test, each against a hand count."""
-    def write(name, variants):
+    def write(name, variants, touched=None):
         vs = [dict(variant=n, outcomes=[t is not None for t in tt], total_times=tt) for n, tt in variants]
+        for v, hit in zip(vs, touched or []):
+            v["collided"] = hit
         (tmp_path / name).write_text(json.dumps(HEAD | dict(variants=vs)))
         return str(tmp_path / name)
 
-    a = write("a.json", [("old", [5.0, 6.0, None, 4.0]), ("new", [4.0, 5.0, 3.0, None])])
+    a = write("a.json", [("old", [5.0, 6.0, None, 4.0]), ("new", [4.0, 5.0, 3.0, None])],
+              touched=[[True, True, False, True], [False, True, True, False]])
     b = write("b.json", [("old", [7.0, None, 5.0]), ("other", [1.0, 1.0, 1.0]), ("new", [6.0, 2.0, 5.0])])
     res = agent_ab.pool([a, b + ":0:2"])
     c0, c1, tot = res["cells"][0], res["cells"][1], res["pooled"]
@@ -99,7 +102,12 @@ def test_pool_pairs_trials_across_files_and_counts_by_hand(tmp_path):
     assert tot["both_picked"] == 4 and (tot["sooner"], tot["later"]) == (3, 0)  # b2 is a tie
     assert tot["tt_ref"] == pytest.approx((5 + 6 + 7 + 5) / 4) and tot["tt_new"] == pytest.approx((4 + 5 + 6 + 5) / 4)
     assert tot["sign_p"] == pytest.approx(2 * 0.5**3)
-    assert "**pooled**" in agent_ab._pool_markdown(res)
+    # touches: only a.json records them; old touched a0, a1, a3, new a1, a2: old only a0, a3, new only a2
+    assert (c0["touch_trials"], c0["ref_touched"], c0["new_touched"]) == (4, 3, 2) and "touch_trials" not in c1
+    assert (tot["touch_trials"], tot["touch_ref_only"], tot["touch_new_only"]) == (4, 2, 1)
+    assert tot["touch_p"] == pytest.approx(1.0)  # exact two-sided McNemar of 2 against 1
+    md = agent_ab._pool_markdown(res)
+    assert "**pooled**" in md and "| 3 -> 2 (2 / 1), 1 |" in md and md.splitlines()[3].endswith("| - |")
     with pytest.raises(SystemExit, match="variant indices"):
         agent_ab.pool([b + ":0"])
     with pytest.raises(SystemExit, match="named twice"):
