@@ -318,9 +318,9 @@ def robot_env_distances(p: Params, geom_xpos, geom_xmat) -> jax.Array:
     # each link's points by a static slice: no per-point gather of the link's pose, and no segment_min, which
     # lowers to a scatter-min (here ~3,900 updates into each link-box pair)
     spans = list(zip((0, *p.link_ends[:-1]), p.link_ends))
-    x = jnp.concatenate([p.link_pts[a:b] @ geom_xmat[g].T + geom_xpos[g] for g, (a, b) in zip(rg[:7], spans)])
+    x = jnp.concatenate([p.link_pts[lo:hi] @ geom_xmat[g].T + geom_xpos[g] for g, (lo, hi) in zip(rg[:7], spans)])
     d_pts = jax.vmap(lambda c, R, h: box_sdf(x, c, R, h), out_axes=1)(c, R, h)  # (P, B)
-    d_links = jnp.stack([d_pts[a:b].min(axis=0) for a, b in spans])
+    d_links = jnp.stack([d_pts[lo:hi].min(axis=0) for lo, hi in spans])
     return jnp.concatenate([d_links, d_tool])
 
 
