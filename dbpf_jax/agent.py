@@ -33,6 +33,10 @@ class DBPFConfig:
         lookahead: look-ahead of the Kalman prediction r (s): perception + planning latency.
         depth_every: control ticks between depth frames (50 Hz / 10 Hz = 5).
         eps_env: env-collision threshold (m); smaller than STORM's 0.05 m so the cup reaches into the bin.
+        env_weight: Eq. 14's weight of the environment-collision cost (CostWeights.env; STORM's 5000). On the
+            hand-pushed bin the plan accepts a wall at 20 mm margin in 4-5 % of trials; a 30 mm margin halves that
+            and costs picks and time (benchmarks/README.md, "The planner margin on Disturbed static"); a heavier
+            weight is the other lever, not yet measured at scale.
         The MPPI noise is sigma = 0.5 rad/s^2 instead of STORM's sqrt(0.005): with STORM's, the mean follows a
         moving target too slowly (about 3.5 s to cross the cell, against 2 s); the selection keeps its choice
         more strongly (w_consistency 0.15) so the target does not jump between equally good candidates.
@@ -90,6 +94,7 @@ class DBPFConfig:
     lookahead: float = 0.1
     depth_every: int = 5
     eps_env: float = 0.02
+    env_weight: float = 5000.0
     reanchor_q: float = 0.05
     grasp_clearance: float = 0.01
     grasp_backoff: tuple = (0.05, 0.10)
@@ -119,6 +124,8 @@ class DBPFConfig:
                              f"got {self.approach_funnel}")
         if not 0.0 <= self.lookahead <= 2.0:
             raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
+        if not 0.0 <= self.env_weight <= 1e6:
+            raise ValueError(f"DBPFConfig.env_weight must be in [0, 1e6], got {self.env_weight}")
 
     @staticmethod
     def controller_sized(num_samples: int, horizon: int = 30) -> ControllerConfig:
@@ -256,7 +263,7 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
                             bin_seen=kf.initialized, T_bin=T_bin, r=r, v_bin=v_bin, perception=p)
         ts, out = task.task_step(tc, abl, state.task, u)
         approach = out.mode == task.Mode.APPROACH
-        w = CostWeights.default(eps_env=cfg.eps_env)
+        w = CostWeights.default(eps_env=cfg.eps_env, env=cfg.env_weight)
         w = w.replace(pose_rot=w.pose_rot * out.w_pose, pose_pos=w.pose_pos * out.w_pose, vel=w.vel * out.w_vel,
                       phi_dynamic=w.phi_dynamic * out.w_bin)
         if cfg.approach_lateral is not None:  # static: without it the term is not traced
