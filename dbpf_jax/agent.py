@@ -35,8 +35,8 @@ class DBPFConfig:
         eps_env: env-collision threshold (m); smaller than STORM's 0.05 m so the cup reaches into the bin.
         env_weight: Eq. 14's weight of the environment-collision cost (CostWeights.env; STORM's 5000). On the
             hand-pushed bin the plan accepts a wall at 20 mm margin in 4-5 % of trials; a 30 mm margin halves that
-            and costs picks and time (benchmarks/README.md, "The planner margin on Disturbed static"); a heavier
-            weight is the other lever, not yet measured at scale.
+            and costs picks and time (benchmarks/README.md, "The planner margin on Disturbed static"); four times
+            this weight left 3 of the 14 traced contact seeds touching, as the default does (C MuJoCo).
         The MPPI noise is sigma = 0.5 rad/s^2 instead of STORM's sqrt(0.005): with STORM's, the mean follows a
         moving target too slowly (about 3.5 s to cross the cell, against 2 s); the selection keeps its choice
         more strongly (w_consistency 0.15) so the target does not jump between equally good candidates.
