@@ -29,7 +29,8 @@
 #             H100 after three sweeps: 52 MB of cache, a 15.2 MB tarball, 24 s. Used the same day on a fresh H200 in
 #             three calls: [".warpcache", ".whl", ".gl", ".gpu"] (the install; the mppi stage may follow),
 #             [".carry1", ".gpu"] (2 s: it only copies the part), [".carry2", ".gpu"] with `warp STAGE...`: the
-#             first Warp processes' setup took 40 s, against 130-204 s on fresh machines without it
+#             first Warp processes' setup (A/Bs) took 40 s, as on the warm machine (34-53 s), where fresh machines
+#             without it spent 130-204 s in a sweep's setup
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
