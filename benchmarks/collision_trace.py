@@ -3,8 +3,9 @@
 Runs trials of one sweep cell on the C MuJoCo back end (full preset) and, at each trial's first collision tick
 (`sim.Metrics.t_collision`: a robot capsule's signed distance to a bin wall, the table, pedestal or conveyor below
 `collision_tol`), records the commanded task mode, whether an object was attached, the robot geom and the box it
-met, the bin's true velocity (a push is a step in it), and the planner's own smallest sphere-bin distance along its
-plan (`DBPFCommand.d_dynamic`, computed on the *estimated* bin). d_dynamic > 0 at a real contact means the
+met, the bin's true velocity (a push is a step in it), the planner's own smallest sphere-bin distance along its
+plan (`DBPFCommand.d_dynamic`, computed on the *estimated* bin) and the plan's cost terms summed over its horizon
+(`DBPFCommand.cost`: pose, vel, bounds, env, self). d_dynamic > 0 at a real contact means the
 estimate or the tracking was off, or that the sim's body is larger than the planner's.
 
 Beside the sim's own check (points on the arm links' collision meshes, `sim.robot_env_distances`), the script
@@ -39,7 +40,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import mujoco
 
-    from dbpf_jax import robot, sim, sim_cpu, task
+    from dbpf_jax import costs, robot, sim, sim_cpu, task
 
     cfg, cell, trials, ep = _track.episodes(a, a.variant)
     p = ep.env.params
@@ -77,6 +78,8 @@ def main(argv=None) -> int:
                                 box=box, depth_mm=round(float(-dist.min() * 1e3), 2),
                                 v_bin_cm_s=[round(float(v) * 100, 2) for v in d.qvel[np.asarray(p.ids["bin_dof"])]],
                                 d_dynamic_mm=round(float(np.asarray(cmd.d_dynamic)[i] * 1e3), 2),
+                                plan_cost={name: round(float(c), 2)
+                                           for name, c in zip(costs.TERMS, np.asarray(cmd.cost)[i])},
                                 mesh_dist_mm=round(dmin * 1e3, 2))
 
     t0 = time.perf_counter()
