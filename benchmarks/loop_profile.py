@@ -71,9 +71,6 @@ def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
         "controller, depth frame (perception + TAMN)": (step, (astate, obs, abl, jnp.asarray(True)),
                                                         1.0 / cfg.depth_every),
     }
-    # inside a part, timed alone (not added to the tick): the robot-environment contact check sim.step runs once a
-    # tick on the arm links' mesh points (sim.robot_env_distances), the part of the env step that is not physics
-    inner = {"robot-env contact check (inside env step)": (contact, (es,), "env step (5 physics steps)")}
     rows = []
     for name, (f, args, rate) in parts.items():
         c, med, best = timed(f, *args, reps=reps)
@@ -83,10 +80,12 @@ def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
     total = sum(r["per_tick_ms"] for r in rows)
     for r in rows:
         r["share"] = r["per_tick_ms"] / total
-    for name, (f, args, within) in inner.items():
-        c, med, best = timed(f, *args, reps=reps)
-        rows.append(dict(part=name, within=within, compile_s=c, median_ms=1e3 * med, min_ms=1e3 * best))
-        print(json.dumps(rows[-1]), flush=True)
+    # timed alone, not added to the tick: the robot-environment contact check sim.step runs once a tick on the arm
+    # links' mesh points (sim.robot_env_distances), the part of the env step that is not physics
+    c, med, best = timed(contact, es, reps=reps)
+    rows.append(dict(part="robot-env contact check (inside env step)", within="env step (5 physics steps)",
+                     compile_s=c, median_ms=1e3 * med, min_ms=1e3 * best))
+    print(json.dumps(rows[-1]), flush=True)
     return dict(batch=B, device=jax.devices()[0].device_kind, platform=platform.node(), rows=rows,
                 per_tick_ms=total, episode_ticks_per_s=B / (total / 1e3))
 
