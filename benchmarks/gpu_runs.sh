@@ -9,7 +9,8 @@
 #   table3    Table III, 100 trials a cell
 #   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes
 #   mppi      benchmarks/mppi.py --full at DBPF's controller settings and at STORM's (--config storm)
-#   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes
+#   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes (PROFILE_TRACE=1:
+#             and per XLA op, where the controller's and the env step's device time goes)
 #   stability benchmarks/mjx_stability.py: physics-only blow-ups under physics variants, float32 and float64
 #   ab        benchmarks/agent_ab.py: paired A/B of controller settings on Table I's cell (AB_ARGS: the variants;
 #             or AB_VARIANTS="v1;v2": one process a variant, side by side, joined by agent_ab.py --merge)
@@ -188,8 +189,10 @@ for stage in "$@"; do
           ${AB_ARGS:---variant base --variant perception.n_focus=0} 2>&1 | grep -v -i warp | tail -8
       fi ;;
     profile)  # the parts of one tick apart, then the whole loop's chunk at LOOP_BATCHES episodes
-      # (rows go to $OUT/profile.log as they are measured, so a call cut by its time limit keeps them)
-      python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" --out "$OUT" > "$OUT/profile.log" 2>&1
+      # (rows go to $OUT/profile.log as they are measured, so a call cut by its time limit keeps them); PROFILE_TRACE=1
+      # also traces the controller and the env step per XLA op (loop_profile.py --trace: busy share, top ops by source)
+      python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" ${PROFILE_TRACE:+--trace} --out "$OUT" \
+        > "$OUT/profile.log" 2>&1
       python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} --chunks 2 \
         --out "$OUT" >> "$OUT/profile.log" 2>&1
       grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;

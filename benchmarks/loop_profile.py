@@ -5,11 +5,14 @@ Each part is the vmapped function `loop_mjx` runs, jitted alone over a batch of 
 with benchmarks/_timing.timed (compile apart, blocked on the outputs). The per-tick share weighs each part by its
 rate: env and controller every tick (50 Hz), marker 30 Hz, depth and perception 10 Hz. The robot-environment contact
 check inside the env step (sim.robot_env_distances on the arm links' mesh points) is timed alone as well, as a row
-with `within` set, not added to the tick.
+with `within` set, not added to the tick. `--trace` then traces the two controller parts and the env step with
+jax.profiler and reads the trace back per XLA op (benchmarks/_trace.py): how much of each call the device is busy,
+how many ops a call runs, and which ops and source lines the time is in (`traces` in the JSON).
 
     python benchmarks/loop_profile.py --out DIR                 # CPU: batch 2, fast preset, 1 object
     python benchmarks/loop_profile.py --out DIR --full          # GPU: batch 500, full preset, 11 objects
     python benchmarks/loop_profile.py --out DIR --full --mjx-impl warp    # the same on MuJoCo Warp
+    python benchmarks/loop_profile.py --out DIR --full --mjx-impl warp --trace    # and where the time goes, per op
 """
 
 from __future__ import annotations
@@ -28,12 +31,16 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from _timing import timed  # noqa: E402
+from _trace import op_profile  # noqa: E402
 from dbpf_jax import agent, loop, sensors, sim, task  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 from dbpf_jax.loop_mjx import _kinematics, wrist_depth  # noqa: E402
 
 
-def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
+TRACED = ("env step (5 physics steps)", "controller, no depth frame", "controller, depth frame (perception + TAMN)")
+
+
+def profile(ep: loop.Episodes, B: int, reps: int, trace: bool = False) -> dict:
     p, cfg = ep.env.params, ep.cfg.agent
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(B)])
     es = jax.jit(jax.vmap(lambda k: sim.reset(p, k, len(keys))))(keys)
@@ -86,8 +93,14 @@ def profile(ep: loop.Episodes, B: int, reps: int) -> dict:
     rows.append(dict(part="robot-env contact check (inside env step)", within="env step (5 physics steps)",
                      compile_s=c, median_ms=1e3 * med, min_ms=1e3 * best))
     print(json.dumps(rows[-1]), flush=True)
+    traces = {}
+    for name in TRACED if trace else ():
+        f, args, _ = parts[name]
+        traces[name] = op_profile(f, *args, reps=reps)
+        print(json.dumps(dict(part=name, **{k: v for k, v in traces[name].items() if k != "top"},
+                              top=traces[name].get("top", [])[:8])), flush=True)
     return dict(batch=B, device=jax.devices()[0].device_kind, platform=platform.node(), rows=rows,
-                per_tick_ms=total, episode_ticks_per_s=B / (total / 1e3))
+                per_tick_ms=total, episode_ticks_per_s=B / (total / 1e3), **(dict(traces=traces) if trace else {}))
 
 
 def main(argv=None):
@@ -96,6 +109,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--reps", type=int, default=None)
     ap.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax", help="MJX's JAX or Warp implementation")
+    ap.add_argument("--trace", action="store_true", help="also trace the controller and env step per XLA op")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     if a.full:
@@ -104,10 +118,10 @@ def main(argv=None):
         cell, lc, B, reps = Cell("middle", 1, "cluttered", "constant", 0.08), loop.LoopConfig.quality("fast"), 2, 2
     B, reps = a.batch or B, a.reps or reps
     lc = dataclasses.replace(lc, mjx_impl=a.mjx_impl)
-    out = dict(profile(loop.Episodes(cell, "mjx", lc), B, reps), mjx_impl=a.mjx_impl)
+    out = dict(profile(loop.Episodes(cell, "mjx", lc), B, reps, a.trace), mjx_impl=a.mjx_impl)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "loop_profile.json").write_text(json.dumps(out, indent=1))
-    print(json.dumps({k: v for k, v in out.items() if k != "rows"}))
+    print(json.dumps({k: v for k, v in out.items() if k not in ("rows", "traces")}))
 
 
 if __name__ == "__main__":
