@@ -5,8 +5,9 @@ Runs trials of one sweep cell on the C MuJoCo back end (full preset) and, at eac
 `collision_tol`), records the commanded task mode, whether an object was attached, the robot geom and the box it
 met, the bin's true velocity (a push is a step in it), the planner's own smallest sphere-bin distance along its
 plan (`DBPFCommand.d_dynamic`, computed on the *estimated* bin) and the plan's cost terms summed over its horizon
-(`DBPFCommand.cost`: pose, vel, bounds, env, self). d_dynamic > 0 at a real contact means the
-estimate or the tracking was off, or that the sim's body is larger than the planner's.
+(`DBPFCommand.cost`: pose, vel, bounds, env, self), when along the plan d_dynamic is (`t_dynamic_s`) and the
+share of MPPI's samples that enter the bin's walls (`pen_frac`: 1, no sample kept clear). d_dynamic > 0 at a real
+contact means the estimate or the tracking was off, or that the sim's body is larger than the planner's.
 
 Beside the sim's own check (points on the arm links' collision meshes, `sim.robot_env_distances`), the script
 measures the meshes exactly with C MuJoCo (`sim_cpu.MeshProbe`, mj_geomDistance on their convex hulls) against the
@@ -78,6 +79,8 @@ def main(argv=None) -> int:
                                 box=box, depth_mm=round(float(-dist.min() * 1e3), 2),
                                 v_bin_cm_s=[round(float(v) * 100, 2) for v in d.qvel[np.asarray(p.ids["bin_dof"])]],
                                 d_dynamic_mm=round(float(np.asarray(cmd.d_dynamic)[i] * 1e3), 2),
+                                t_dynamic_s=round(float(np.asarray(cmd.t_dynamic)[i]), 3),
+                                pen_frac=round(float(np.asarray(cmd.pen_frac)[i]), 4),
                                 plan_cost={name: round(float(c), 2)
                                            for name, c in zip(costs.TERMS, np.asarray(cmd.cost)[i])},
                                 mesh_dist_mm=round(dmin * 1e3, 2))

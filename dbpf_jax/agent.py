@@ -186,6 +186,8 @@ class DBPFCommand:
     T_target: jax.Array  # (4, 4) s_tar given to the optimiser
     safe_stop: jax.Array  # () bool
     d_dynamic: jax.Array  # () smallest sphere-bin distance along the plan (m)
+    t_dynamic: jax.Array  # () when along the plan (s from now) d_dynamic is (NaN: no optimiser)
+    pen_frac: jax.Array  # () share of the optimiser's samples that enter the bin's walls (NaN: no optimiser)
     cost: jax.Array  # (5,) the plan's terms summed over the horizon, costs.TERMS order (NaN: no optimiser)
 
 
@@ -286,7 +288,8 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
         new = DBPFState(kf=kf, task=ts, ctrl=cs, perception=p, key=key,
                         n_frames=state.n_frames + jnp.asarray(depth_tick, jnp.int32), n_empty=n_empty)
         return new, DBPFCommand(q=cmd.q, qd=cmd.qd, vacuum=out.vacuum, mode=out.mode, T_target=out.T_target,
-                                safe_stop=cmd.safe_stop, d_dynamic=cmd.d_dynamic, cost=cmd.cost)
+                                safe_stop=cmd.safe_stop, d_dynamic=cmd.d_dynamic, t_dynamic=cmd.t_dynamic,
+                                pen_frac=cmd.pen_frac, cost=cmd.cost)
 
     return init, step
 

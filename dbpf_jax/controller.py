@@ -137,6 +137,9 @@ class Command:
 
     cost: (5,) terms of the mean trajectory summed over the horizon, in costs.TERMS order.
     d_static, d_dynamic, d_self: smallest distances (m) along the mean trajectory.
+    t_dynamic: time from now (s) of the mean trajectory's state closest to the bin (where d_dynamic is).
+    pen_frac: fraction of the K samples whose trajectory enters the estimated bin's walls (a sphere-bin distance
+        below zero at some step): 1 means no sampled plan kept clear, so the optimiser had none to prefer.
     n_bad: number of samples with a non-finite cost.
     """
 
@@ -147,6 +150,8 @@ class Command:
     d_static: jax.Array
     d_dynamic: jax.Array
     d_self: jax.Array
+    t_dynamic: jax.Array
+    pen_frac: jax.Array
     n_bad: jax.Array
 
 
@@ -208,8 +213,12 @@ def make_controller(cfg: ControllerConfig, params: ControllerParams):
         alpha_v = jnp.where(inputs_ok, obs.alpha_v, 0.0)
 
         def cost_fn(roll: mppi.Rollout):
-            return costs.stage_costs(panda, params.static, params.bin_cuboids, params.bin_z, roll.q, roll.qd,
-                                     roll.qdd, roll.t, T_target, bin_pose, v_bin, alpha_v, obs.weights)
+            c, aux = costs.stage_costs(panda, params.static, params.bin_cuboids, params.bin_z, roll.q, roll.qd,
+                                       roll.qdd, roll.t, T_target, bin_pose, v_bin, alpha_v, obs.weights)
+            pen = jnp.any(aux["d_dynamic"] < 0.0, axis=-1)  # (K,) the sample enters the bin's walls
+            # per sample (mppi.iterate keeps the mean's, sample 0): pen_frac is the samples' share, the same in each
+            return c, dict(aux, pen_frac=jnp.broadcast_to(jnp.mean(pen.astype(c.dtype)), pen.shape),
+                           t_dynamic=roll.t[jnp.argmin(aux["d_dynamic"], axis=-1)])
 
         noise_map = None
         if cfg.task_noise is not None:  # static: without it nothing is traced
@@ -225,7 +234,8 @@ def make_controller(cfg: ControllerConfig, params: ControllerParams):
         cmd = Command(q=q_cmd, qd=qd_cmd, safe_stop=safe_stop,
                       cost=jnp.stack([jnp.sum(aux[k]) for k in costs.TERMS]),
                       d_static=jnp.min(aux["d_static"]), d_dynamic=jnp.min(aux["d_dynamic"]),
-                      d_self=jnp.min(aux["d_self"]), n_bad=n_bad)
+                      d_self=jnp.min(aux["d_self"]), t_dynamic=aux["t_dynamic"], pen_frac=aux["pen_frac"],
+                      n_bad=n_bad)
         return CtrlState(mppi=ms, q_cmd=q_cmd, qd_cmd=qd_cmd, tick=state.tick + 1), cmd
 
     return init, step

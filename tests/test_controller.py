@@ -219,6 +219,28 @@ def test_nan_observation_gives_a_flagged_safe_stop(panda, ctrl):
     np.testing.assert_allclose(np.asarray(cmd.q[1]), np.asarray(robot.Q_HOME), atol=1e-6)
 
 
+def test_pen_frac_and_t_dynamic_against_the_wall_sdf(panda, ctrl):
+    """Episodes 0-1: the tool inside the bin's -y wall at rest (the wall's analytic SDF says a sphere is in it), so
+    the first step of every sample is too: pen_frac 1. Episodes 2-3: the bin 10 m away: pen_frac 0. t_dynamic is
+    always one of the horizon's state times (mppi.dt_schedule's cumulative sums)."""
+    init, vstep, _, params = ctrl
+    y_wall = BIN_POSE[1] - bins.resolve_bin("middle")[1] / 2
+    q_in = ik(panda, down_pose([0.5, y_wall, 0.06]), robot.Q_HOME)
+    d0 = np.asarray(collision.bin_distances(collision.bin_local("middle"), jnp.asarray(BIN_POSE, jnp.float32), 0.0,
+                                            robot.sphere_positions(panda, jnp.asarray(q_in)), panda.sphere_radius))
+    assert d0.min() < -0.005  # the reference: a sphere 5 mm or more inside the wall
+    q = np.tile(q_in, (N_EP, 1))
+    obs = batch_obs(q, np.zeros_like(q), np.tile(down_pose([0.5, 0.05, 0.09]), (N_EP, 1, 1)))
+    obs = obs.replace(bin_pose=obs.bin_pose.at[2:].set(jnp.asarray([10.0, 0.0, 0.0])))
+    states = jax.vmap(init)(jnp.asarray(q), jax.random.split(jax.random.PRNGKey(2), N_EP))
+    _, cmd = vstep(states, obs)
+    pen, t_dyn, d_dyn = (np.asarray(x) for x in (cmd.pen_frac, cmd.t_dynamic, cmd.d_dynamic))
+    np.testing.assert_array_equal(pen, [1.0, 1.0, 0.0, 0.0])
+    assert np.all(d_dyn[:2] < 0) and np.all(d_dyn[2:] > 1.0)
+    times = np.cumsum(mppi.dt_schedule(mppi.MPPIConfig(num_samples=K)))
+    assert all(np.isclose(times, t).any() for t in t_dyn), t_dyn
+
+
 def test_ruckig_adapter_stays_within_franka_limits(panda):
     from dbpf_jax.realtime import JointInterpolator
 

@@ -350,7 +350,8 @@ def make_baseline(name: str, cfg, params, scorer, planner=None, bc: BaselineConf
                             T_lift=T_lift, n_frames=state.n_frames + jnp.asarray(depth_tick, jnp.int32),
                             n_empty=n_empty)
         cmd = DBPFCommand(q=q_cmd, qd=qd_cmd, vacuum=out.vacuum, mode=new_mode, T_target=out.T_target,
-                          safe_stop=safe_stop, d_dynamic=jnp.asarray(FAR), cost=jnp.full(5, jnp.nan))
+                          safe_stop=safe_stop, d_dynamic=jnp.asarray(FAR), t_dynamic=jnp.asarray(jnp.nan),
+                          pen_frac=jnp.asarray(jnp.nan), cost=jnp.full(5, jnp.nan))
         return new, cmd
 
     return init, step
