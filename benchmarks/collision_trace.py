@@ -3,11 +3,12 @@
 Runs trials of one sweep cell on the C MuJoCo back end (full preset) and, at each trial's first collision tick
 (`sim.Metrics.t_collision`: a robot capsule's signed distance to a bin wall, the table, pedestal or conveyor below
 `collision_tol`), records the commanded task mode, whether an object was attached, the robot geom and the box it
-met, the bin's true velocity (a push is a step in it), the planner's own smallest sphere-bin distance along its
-plan (`DBPFCommand.d_dynamic`, computed on the *estimated* bin) and the plan's cost terms summed over its horizon
-(`DBPFCommand.cost`: pose, vel, bounds, env, self), when along the plan d_dynamic is (`t_dynamic_s`) and the
-share of MPPI's samples that enter the bin's walls (`pen_frac`: 1, no sample kept clear). d_dynamic > 0 at a real
-contact means the estimate or the tracking was off, or that the sim's body is larger than the planner's.
+met, the bin's true velocity (a push is a step in it) and the tool's (`v_tool_cm_s`), the planner's own smallest
+sphere-bin distance along its plan (`DBPFCommand.d_dynamic`, computed on the *estimated* bin) and the plan's cost
+terms summed over its horizon (`DBPFCommand.cost`: pose, vel, bounds, env, self), when along the plan d_dynamic is
+(`t_dynamic_s`) and the share of MPPI's samples that enter the bin's walls (`pen_frac`: 1, no sample kept clear).
+d_dynamic > 0 at a real contact means the estimate or the tracking was off, or that the sim's body is larger than
+the planner's.
 
 Beside the sim's own check (points on the arm links' collision meshes, `sim.robot_env_distances`), the script
 measures the meshes exactly with C MuJoCo (`sim_cpu.MeshProbe`, mj_geomDistance on their convex hulls) against the
@@ -52,6 +53,12 @@ def main(argv=None) -> int:
     probe = sim_cpu.MeshProbe(ep.sc.model, p)
     n_links = probe.n_links  # rows of `dist`: the links' meshes, then the camera, tool and cup (the sim's shapes)
     mesh_min, mesh_first = np.full(len(trials), np.inf), {}
+    vel6 = np.zeros(6)
+
+    def tool_velocity(model, d) -> list[float]:  # the tool capsule's linear velocity in the world frame (cm/s)
+        gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "tool_c")
+        mujoco.mj_objectVelocity(model, d, mujoco.mjtObj.mjOBJ_GEOM, gid, vel6, 0)  # [angular, linear]
+        return [round(float(v) * 100, 2) for v in vel6[3:]]
 
     def on_tick(k, state, cmd, depth):
         coll = np.asarray(state.tick.metrics.collision)
@@ -78,6 +85,7 @@ def main(argv=None) -> int:
                                             else mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(rg[gi]))),
                                 box=box, depth_mm=round(float(-dist.min() * 1e3), 2),
                                 v_bin_cm_s=[round(float(v) * 100, 2) for v in d.qvel[np.asarray(p.ids["bin_dof"])]],
+                                v_tool_cm_s=tool_velocity(model, d),
                                 d_dynamic_mm=round(float(np.asarray(cmd.d_dynamic)[i] * 1e3), 2),
                                 t_dynamic_s=round(float(np.asarray(cmd.t_dynamic)[i]), 3),
                                 pen_frac=round(float(np.asarray(cmd.pen_frac)[i]), 4),
