@@ -37,6 +37,9 @@ class DBPFConfig:
             hand-pushed bin the plan accepts a wall at 20 mm margin in 4-5 % of trials; a 30 mm margin halves that
             and costs picks and time (benchmarks/README.md, "The planner margin on Disturbed static"); four times
             this weight left 3 of the 14 traced contact seeds touching, as the default does (C MuJoCo).
+        env_brake: CostWeights.env_brake, a margin on the bin's walls that grows with the speed a sphere closes on
+            them (s; None, the default: Eq. 14's fixed margin). At the traced contacts the tool closed on the wall
+            at 20-27 cm/s and every MPPI sample entered it (benchmarks/README.md).
         The MPPI noise is sigma = 0.5 rad/s^2 instead of STORM's sqrt(0.005): with STORM's, the mean follows a
         moving target too slowly (about 3.5 s to cross the cell, against 2 s); the selection keeps its choice
         more strongly (w_consistency 0.15) so the target does not jump between equally good candidates.
@@ -95,6 +98,7 @@ class DBPFConfig:
     depth_every: int = 5
     eps_env: float = 0.02
     env_weight: float = 5000.0
+    env_brake: float | None = None
     reanchor_q: float = 0.05
     grasp_clearance: float = 0.01
     grasp_backoff: tuple = (0.05, 0.10)
@@ -126,6 +130,8 @@ class DBPFConfig:
             raise ValueError(f"DBPFConfig.lookahead must be in [0, 2] s, got {self.lookahead}")
         if not 0.0 <= self.env_weight <= 1e6:
             raise ValueError(f"DBPFConfig.env_weight must be in [0, 1e6], got {self.env_weight}")
+        if self.env_brake is not None and not 0.0 <= self.env_brake <= 1.0:
+            raise ValueError(f"DBPFConfig.env_brake must be None or in [0, 1] s, got {self.env_brake}")
 
     @staticmethod
     def controller_sized(num_samples: int, horizon: int = 30) -> ControllerConfig:
@@ -265,7 +271,7 @@ def make_dbpf(cfg: DBPFConfig, params: DBPFParams, scorer):
                             bin_seen=kf.initialized, T_bin=T_bin, r=r, v_bin=v_bin, perception=p)
         ts, out = task.task_step(tc, abl, state.task, u)
         approach = out.mode == task.Mode.APPROACH
-        w = CostWeights.default(eps_env=cfg.eps_env, env=cfg.env_weight)
+        w = CostWeights.default(eps_env=cfg.eps_env, env=cfg.env_weight, env_brake=cfg.env_brake)
         w = w.replace(pose_rot=w.pose_rot * out.w_pose, pose_pos=w.pose_pos * out.w_pose, vel=w.vel * out.w_vel,
                       phi_dynamic=w.phi_dynamic * out.w_bin)
         if cfg.approach_lateral is not None:  # static: without it the term is not traced

@@ -30,6 +30,10 @@ class CostWeights:
     bounds: soft joint position/velocity/acceleration bounds, Eq. 5 (STORM 1000).
     env: environment collision, Eq. 14 (STORM 5000); phi_static, phi_dynamic: phi_1, phi_2 of Eq. 14.
     eps_env: env-collision threshold (STORM's activation distance 0.05 m).
+    env_brake: a braking margin on the bin's walls (s; None: not traced, the compiled step is the one without it):
+        each sphere's bin threshold grows by env_brake times the speed at which the sphere closes on the bin
+        (-d d_dynamic / dt along the rollout, in the bin's predicted frame, 0 when it moves away or along a wall),
+        so a tool coming fast at a wall pays for it early, and one descending beside it pays nothing more.
     self_col, eps_self: self-collision weight and threshold, Eq. 15.
     predict: 1 places the bin (and the target it carries) at its predicted pose x + v_bin t for every horizon
         step; 0 keeps both where they were observed (the paper's formulation).
@@ -44,6 +48,7 @@ class CostWeights:
     phi_static: jax.Array = 1.0
     phi_dynamic: jax.Array = 1.0
     eps_env: jax.Array = 0.05
+    env_brake: jax.Array | None = None
     self_col: jax.Array = 5000.0
     eps_self: jax.Array = 0.01
     predict: jax.Array = 1.0
@@ -201,13 +206,24 @@ def bound_cost(x: jax.Array, lo: jax.Array, hi: jax.Array, w: jax.Array, shrink:
 
 
 def env_collision_cost(d_static: jax.Array, d_dynamic: jax.Array, phi_static: jax.Array, phi_dynamic: jax.Array,
-                       eps: jax.Array, w: jax.Array) -> jax.Array:
-    """Eq. 14 as a penalty: w sum_spheres [phi_1 hinge(eps - d_static) + phi_2 hinge(eps - d_dynamic)].
+                       eps: jax.Array, w: jax.Array, eps_dynamic: jax.Array | None = None) -> jax.Array:
+    """Eq. 14 as a penalty: w sum_spheres [phi_1 hinge(eps - d_static) + phi_2 hinge(eps_dynamic - d_dynamic)].
 
     The constraint phi_1 d_static + phi_2 d_dynamic - eps_env > 0 is read per distance (a linear sum of the two
     distances would let a far static scene hide a bin penetration). d_*: (S, ...) sphere distances -> (...).
+    eps_dynamic: the bin's threshold, eps (default) or per distance (braking_threshold).
     """
-    return w * jnp.sum(phi_static * jax.nn.relu(eps - d_static) + phi_dynamic * jax.nn.relu(eps - d_dynamic), 0)
+    eps_d = eps if eps_dynamic is None else eps_dynamic
+    return w * jnp.sum(phi_static * jax.nn.relu(eps - d_static) + phi_dynamic * jax.nn.relu(eps_d - d_dynamic), 0)
+
+
+def braking_threshold(d: jax.Array, t: jax.Array, eps: jax.Array, brake: jax.Array) -> jax.Array:
+    """eps + brake * closing speed of each distance d (S, H, ...) along the horizon's state times t (H,): the
+    closing speed is -(d_h - d_(h-1)) / (t_h - t_(h-1)) where positive, else 0; the first state takes the first
+    difference's (the rollout has no distance at t = 0)."""
+    rate = jnp.diff(d, axis=1) / jnp.diff(t).reshape((1, -1) + (1,) * (d.ndim - 2))
+    rate = jnp.concatenate([rate[:, :1], rate], axis=1)
+    return eps + brake * jax.nn.relu(-rate)
 
 
 def self_collision_cost(d_links: jax.Array, eps: jax.Array, w: jax.Array) -> jax.Array:
@@ -248,7 +264,8 @@ def stage_costs(panda: Panda, static: collision.Cuboids, bin_cuboids: collision.
     pose_h = (bin_pose + jnp.concatenate([shift[:, :2], jnp.zeros_like(t)[:, None]], -1))[:, None, :]  # (H, 1, 3)
     d_dynamic = collision.bin_sdf_xyz(bin_cuboids, pose_h, bin_z, x, y, z) - r
     d_self = collision.self_distance_xyz(panda, x, y, z)  # (H, K)
-    f_env = env_collision_cost(d_static, d_dynamic, w.phi_static, w.phi_dynamic, w.eps_env, w.env)
+    eps_dyn = None if w.env_brake is None else braking_threshold(d_dynamic, t, w.eps_env, w.env_brake)
+    f_env = env_collision_cost(d_static, d_dynamic, w.phi_static, w.phi_dynamic, w.eps_env, w.env, eps_dyn)
     f_self = self_collision_cost(d_self, w.eps_self, w.self_col)
     terms = {"pose": f_pose, "vel": f_vel, "bounds": f_bounds, "env": f_env, "self": f_self,
              "d_static": d_static.min(0), "d_dynamic": d_dynamic.min(0), "d_self": d_self}

@@ -173,6 +173,25 @@ def test_cost_terms_closed_form(panda):
     np.testing.assert_allclose(costs.self_collision_cost(jnp.array([0.0, 0.02]), 0.01, 100.0), [1.0, 0.0], atol=1e-6)
 
 
+def test_braking_threshold_closed_form(panda):
+    """Sphere 0 closes on the wall at 0.25 m/s, sphere 1 moves away, sphere 2 closes then recedes: the bin's
+    threshold is eps + brake * max(0, -dd/dt) per step, the first step taking the first difference's."""
+    t = jnp.asarray(np.cumsum(np.r_[np.full(3, 0.02), 0.05, 0.1]), jnp.float32)  # (H,) state times, uneven steps
+    tn = np.asarray(t)
+    d = np.stack([0.10 - 0.25 * tn, 0.05 + 0.1 * tn,
+                  0.08 - 0.3 * np.minimum(tn, 0.06) + 0.3 * np.maximum(tn - 0.06, 0)])
+    got = np.asarray(costs.braking_threshold(jnp.asarray(d[:, :, None], jnp.float32), t, 0.02, 0.1))[:, :, 0]
+    np.testing.assert_allclose(got[0], 0.02 + 0.1 * 0.25, atol=1e-5)
+    np.testing.assert_allclose(got[1], 0.02, atol=1e-6)
+    np.testing.assert_allclose(got[2], [0.05, 0.05, 0.05, 0.02, 0.02], atol=1e-5)
+    # in Eq. 14's hinge: sphere 0 at 30 mm pays for 15 mm of margin with the brake, none without it
+    cost = costs.env_collision_cost(jnp.full((1, 1), 1.0), jnp.full((1, 1), 0.03), 1.0, 1.0, 0.02, 100.0,
+                                    jnp.full((1, 1), 0.045))
+    np.testing.assert_allclose(cost, [100.0 * 0.015], rtol=1e-5)
+    np.testing.assert_allclose(costs.env_collision_cost(jnp.full((1, 1), 1.0), jnp.full((1, 1), 0.03), 1.0, 1.0,
+                                                        0.02, 100.0), [0.0], atol=1e-7)
+
+
 def test_grasp_clearance_matches_the_arms_wrist_spheres(panda):
     """The wrist spheres placed from the tool pose alone are the arm's own (FK) spheres, and their bin
     distances, shifted along the approach axis, are the brute-force NumPy minimum."""

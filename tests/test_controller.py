@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dbpf_jax import bins, collision, controller as C, mppi, robot
+from dbpf_jax import bins, collision, controller as C, costs, mppi, robot
 from dbpf_jax.costs import CostWeights
 
 K = 128  # samples: passes every closed-loop test here; K = 96 tracks but is too slow over the bin wall
@@ -239,6 +239,30 @@ def test_pen_frac_and_t_dynamic_against_the_wall_sdf(panda, ctrl):
     assert np.all(d_dyn[:2] < 0) and np.all(d_dyn[2:] > 1.0)
     times = np.cumsum(mppi.dt_schedule(mppi.MPPIConfig(num_samples=K)))
     assert all(np.isclose(times, t).any() for t in t_dyn), t_dyn
+
+
+def test_env_brake_zero_is_the_plain_margin_and_positive_adds_cost(panda, ctrl):
+    """The tool moving at 0.3 m/s towards the bin's -y wall from 6 cm outside it: env_brake 0 plans exactly as
+    no brake (the threshold is eps + 0); env_brake 0.2 s charges the same plan (the reported cost is sample 0's,
+    the mean before its update) more, as its spheres close on the wall and their threshold grows."""
+    init, vstep, _, _ = ctrl
+    y_wall = BIN_POSE[1] - bins.resolve_bin("middle")[1] / 2
+    q0 = ik(panda, down_pose([0.5, y_wall - 0.06, 0.06]), robot.Q_HOME)
+    J = np.asarray(robot.jacobian(panda, jnp.asarray(q0)))
+    qd0 = (np.linalg.pinv(J) @ np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0])).astype(np.float32)  # tool at +y 0.3 m/s
+    q, qd = np.tile(q0, (N_EP, 1)), np.tile(qd0, (N_EP, 1))
+    targets = np.tile(down_pose([0.5, 0.05, 0.09]), (N_EP, 1, 1))
+    states = jax.vmap(init)(jnp.asarray(q), jax.random.split(jax.random.PRNGKey(3), N_EP))
+    obs = batch_obs(q, qd, targets)
+    cmds = {}
+    for brake in (None, 0.0, 0.2):
+        w = CostWeights.default(env_brake=brake)
+        o = obs.replace(weights=jax.tree.map(lambda a: jnp.broadcast_to(a, (N_EP,)), w))
+        cmds[brake] = vstep(states, o)[1]
+    np.testing.assert_array_equal(np.asarray(cmds[0.0].q), np.asarray(cmds[None].q))
+    np.testing.assert_array_equal(np.asarray(cmds[0.0].cost), np.asarray(cmds[None].cost))
+    env = lambda c: np.asarray(c.cost)[:, costs.TERMS.index("env")]  # noqa: E731
+    assert np.all(env(cmds[0.2]) > env(cmds[None]) + 1.0), (env(cmds[0.2]), env(cmds[None]))
 
 
 def test_ruckig_adapter_stays_within_franka_limits(panda):

@@ -148,7 +148,7 @@ def test_surpass_leads_the_tracked_target_without_running_away():
 @pytest.mark.parametrize("field, value", [("grasp_depth", -0.01), ("grasp_depth", 0.2), ("grasp_clearance", 0.5),
                                           ("grasp_backoff", (0.0,)), ("lookahead", 3.0), ("depth_every", 0),
                                           ("approach_funnel", 0.0), ("approach_funnel", 0.5),
-                                          ("approach_lateral", -1.0), ("env_weight", -1.0)])
+                                          ("approach_lateral", -1.0), ("env_weight", -1.0), ("env_brake", 2.0)])
 def test_dbpf_config_bad_values_name_the_field(field, value):
     from dbpf_jax.agent import DBPFConfig
 
