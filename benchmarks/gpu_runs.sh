@@ -64,6 +64,9 @@
 # the warm machine Table I's 100 in 168 s and Table II's 900 (SHARDS=2, batches of 300) in 399 s; with little budget
 # left spend the tries on a short stage (MPPI_SAMPLES="500 1000" gpu_runs.sh mppi, with the install:
 # 253 s on an H200, 242 s on an H100; on 2026-12-21 a call naming nvidia-h200 with 404 s left got an H100).
+# A/Bs (AB_VARIANTS, two variants side by side) on a warm H200, 2026-12-21: two cells of 100 pairs one after the
+# other in 273 s (the first call, with its compiles), then 149-157 s a call; `bench` 398 s; `profile` with the
+# warp stage 159 s.
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
