@@ -194,6 +194,7 @@ def make_controller(cfg: ControllerConfig, params: ControllerParams):
     mcfg = cfg.mppi
     dt = cfg.dt_ctrl
     u_max = jnp.minimum(cfg.max_acc, 0.95 * panda.qdd_max)
+    t_states = jnp.asarray(np.cumsum(mppi.dt_schedule(mcfg)), jnp.float32)  # (H,) the rollout's state times (s)
 
     def init(q: jax.Array, key: jax.Array) -> CtrlState:
         q = jnp.asarray(q, jnp.float32)
@@ -216,9 +217,8 @@ def make_controller(cfg: ControllerConfig, params: ControllerParams):
             c, aux = costs.stage_costs(panda, params.static, params.bin_cuboids, params.bin_z, roll.q, roll.qd,
                                        roll.qdd, roll.t, T_target, bin_pose, v_bin, alpha_v, obs.weights)
             pen = jnp.any(aux["d_dynamic"] < 0.0, axis=-1)  # (K,) the sample enters the bin's walls
-            # per sample (mppi.iterate keeps the mean's, sample 0): pen_frac is the samples' share, the same in each
-            return c, dict(aux, pen_frac=jnp.broadcast_to(jnp.mean(pen.astype(c.dtype)), pen.shape),
-                           t_dynamic=roll.t[jnp.argmin(aux["d_dynamic"], axis=-1)])
+            # mppi.iterate keeps sample 0's aux (the mean's): the samples' share goes in as the same value in each
+            return c, dict(aux, pen_frac=jnp.broadcast_to(jnp.mean(pen.astype(c.dtype)), pen.shape))
 
         noise_map = None
         if cfg.task_noise is not None:  # static: without it nothing is traced
@@ -234,8 +234,8 @@ def make_controller(cfg: ControllerConfig, params: ControllerParams):
         cmd = Command(q=q_cmd, qd=qd_cmd, safe_stop=safe_stop,
                       cost=jnp.stack([jnp.sum(aux[k]) for k in costs.TERMS]),
                       d_static=jnp.min(aux["d_static"]), d_dynamic=jnp.min(aux["d_dynamic"]),
-                      d_self=jnp.min(aux["d_self"]), t_dynamic=aux["t_dynamic"], pen_frac=aux["pen_frac"],
-                      n_bad=n_bad)
+                      d_self=jnp.min(aux["d_self"]), t_dynamic=t_states[jnp.argmin(aux["d_dynamic"])],
+                      pen_frac=aux["pen_frac"], n_bad=n_bad)
         return CtrlState(mppi=ms, q_cmd=q_cmd, qd_cmd=qd_cmd, tick=state.tick + 1), cmd
 
     return init, step
