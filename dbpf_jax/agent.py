@@ -24,6 +24,11 @@ from dbpf_jax.controller import ControllerConfig, ControllerParams, Observation,
 from dbpf_jax.costs import CostWeights
 from dbpf_jax.mppi import MPPIConfig
 
+# DBPFConfig fields added after sweeps had recorded their settings, each at the value that runs the program those
+# sweeps ran (env_weight: the STORM weight it had been, hard-coded; env_brake None traces nothing): a resumed sweep
+# whose recorded settings lack one reads it as this value (loop.make_batch_runner, sweep.run_sweep)
+ADDED_NEUTRAL = {"env_weight": 5000.0, "env_brake": None}
+
 
 @dataclasses.dataclass(frozen=True)
 class DBPFConfig:

@@ -339,4 +339,5 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
     # settings (the MJX implementation is recorded per trial, as the back end)
     run_batch.settings = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(lc), default=repr)).items()
                           if k != "mjx_impl"}
+    run_batch.settings_absent = {f"agent.{k}": v for k, v in agent.ADDED_NEUTRAL.items()}
     return run_batch, backend, device, batch

@@ -105,15 +105,23 @@ def code_version(root: str | Path | None = None) -> str:
     return ", ".join(out)
 
 
-def settings_diff(before: dict, after: dict, prefix: str = "") -> list[str]:
-    """The dotted paths whose values differ between two nested settings dicts, as 'path: before -> after'."""
+def settings_diff(before: dict, after: dict, prefix: str = "", absent_as: dict | None = None) -> list[str]:
+    """The dotted paths whose values differ between two nested settings dicts, as 'path: before -> after'.
+
+    absent_as: {dotted path: value} for fields added after settings were first recorded, each with the value that
+    runs the program those settings ran; a field missing on one side reads as that value (so a new field at its
+    neutral value is no difference, and at any other value is one).
+    """
+    absent_as = absent_as or {}
     out = []
     for k in sorted(set(before) | set(after)):
-        a, b = before.get(k, "(absent)"), after.get(k, "(absent)")
+        path = f"{prefix}{k}"
+        a = before.get(k, absent_as.get(path, "(absent)"))
+        b = after.get(k, absent_as.get(path, "(absent)"))
         if isinstance(a, dict) and isinstance(b, dict):
-            out += settings_diff(a, b, f"{prefix}{k}.")
+            out += settings_diff(a, b, f"{path}.", absent_as)
         elif a != b:
-            out.append(f"{prefix}{k}: {_short(a)} -> {_short(b)}")
+            out.append(f"{path}: {_short(a)} -> {_short(b)}")
     return out
 
 

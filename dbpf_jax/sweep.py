@@ -79,7 +79,9 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
     A runner may carry `settings` (a JSON-able dict: the controller and environment settings its episodes use);
     they are recorded in the run's row before its first trial (so a run killed mid-way keeps them), and a sweep
     resumed with other settings than the last run that added trials is refused (SettingsChanged, a ValueError
-    naming the fields that differ), since its trials would silently mix two controllers.
+    naming the fields that differ), since its trials would silently mix two controllers. A runner's
+    `settings_absent` ({dotted path: value}) names fields added since, at the value that runs the earlier program:
+    settings recorded without such a field read as that value.
     allow_changed_settings: add to it anyway (the run records its own settings).
 
     Returns:
@@ -95,7 +97,7 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
     with ResultStore(db) as store:
         before = store.last_settings(cfg.name)
         if settings is not None and before is not None and not allow_changed_settings:
-            diff = settings_diff(before, settings)
+            diff = settings_diff(before, settings, absent_as=getattr(run_batch, "settings_absent", None))
             if diff:
                 raise SettingsChanged(f"settings: this sweep's trials in {db} ran with other settings than this run's "
                                  f"({'; '.join(diff[:8])}{'; ...' if len(diff) > 8 else ''}); allowed: the same "

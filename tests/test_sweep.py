@@ -135,6 +135,49 @@ def test_a_resumed_sweep_with_other_settings_is_refused(tmp_path):
         assert s.last_settings("another sweep") is None
 
 
+def test_a_field_added_at_its_neutral_value_resumes_a_sweep_recorded_without_it(tmp_path):
+    """Settings recorded before a field existed read it at the runner's `settings_absent` value: the same program
+    resumes without --allow-changed-settings, another value of the new field is refused by name. The committed
+    Table III database of 2026-12-20 (recorded before env_weight and env_brake) against today's full-quality
+    runner: no difference."""
+    import pathlib
+    import shutil
+
+    from dbpf_jax.experiments import builtin_configs, load_config
+    from dbpf_jax.loop import make_batch_runner
+    from dbpf_jax.results import settings_diff
+
+    cfg = parse_config({"scenario": {"objects": [1]}, "method": {"name": ["dbpf"]}, "run": {"trials": 3}})
+    db = str(tmp_path / "r.sqlite")
+    old = {"agent": {"eps_env": 0.02}, "n_layouts": 8}
+    run_sweep(cfg, db, WithSettings(old), batch=1, backend="test", device="cpu", progress=False, max_trials=1)
+    neutral, braked = ({"agent": {"eps_env": 0.02, "env_brake": v}, "n_layouts": 8} for v in (None, 0.1))
+    with pytest.raises(ValueError, match=r"agent\.env_brake: '\(absent\)' -> 0\.1"):
+        run_sweep(cfg, db, WithSettings(braked), batch=1, backend="test", device="cpu", progress=False)
+    runner = WithSettings(neutral)
+    with pytest.raises(ValueError, match=r"agent\.env_brake: '\(absent\)' -> None"):
+        run_sweep(cfg, db, runner, batch=1, backend="test", device="cpu", progress=False)  # no settings_absent
+    runner.settings_absent = {"agent.env_brake": None}
+    assert run_sweep(cfg, db, runner, batch=1, backend="test", device="cpu", progress=False, max_trials=1)["ran"] == 1
+    braked_runner = WithSettings(braked)
+    braked_runner.settings_absent = runner.settings_absent
+    with pytest.raises(ValueError, match=r"agent\.env_brake: None -> 0\.1"):  # the last run recorded None
+        run_sweep(cfg, db, braked_runner, batch=1, backend="test", device="cpu", progress=False)
+    assert settings_diff({"a": 1}, {"a": 1, "b": 2}, absent_as={"b": 2}) == []
+    assert settings_diff({"a": 1, "b": 3}, {"a": 1}, absent_as={"b": 2}) == ["b: 3 -> 2"]
+
+    committed = pathlib.Path(__file__).parents[1] / "benchmarks/results/gpu/table3_v3_warp_h200_h100.sqlite"
+    shutil.copy(committed, tmp_path / "t3.sqlite")  # read a copy: the committed file stays as it is
+    with ResultStore(tmp_path / "t3.sqlite") as s:
+        recorded = s.last_settings("table3")
+    assert "env_brake" not in recorded["agent"] and "env_weight" not in recorded["agent"]
+    now = make_batch_runner(load_config(builtin_configs()["table3"]), backend="cpu", quality="full",
+                            mjx_impl="warp")[0]
+    assert settings_diff(recorded, now.settings) == ["agent.env_brake: '(absent)' -> None",
+                                                     "agent.env_weight: '(absent)' -> 5000.0"]
+    assert settings_diff(recorded, now.settings, absent_as=now.settings_absent) == []
+
+
 def test_a_database_from_before_the_settings_and_code_columns_resumes_and_gains_them(tmp_path):
     import sqlite3
 
