@@ -176,6 +176,10 @@ def test_a_field_added_at_its_neutral_value_resumes_a_sweep_recorded_without_it(
     assert settings_diff(recorded, now.settings) == ["agent.env_brake: '(absent)' -> None",
                                                      "agent.env_weight: '(absent)' -> 5000.0"]
     assert settings_diff(recorded, now.settings, absent_as=now.settings_absent) == []
+    import dataclasses
+
+    from dbpf_jax.agent import ADDED_NEUTRAL, DBPFConfig
+    assert set(ADDED_NEUTRAL) <= {f.name for f in dataclasses.fields(DBPFConfig)}  # no stale or misspelt name
 
 
 def test_a_database_from_before_the_settings_and_code_columns_resumes_and_gains_them(tmp_path):
