@@ -140,9 +140,11 @@ def test_a_field_added_at_its_neutral_value_resumes_a_sweep_recorded_without_it(
     resumes without --allow-changed-settings, another value of the new field is refused by name. The committed
     Table III database of 2026-12-20 (recorded before env_weight and env_brake) against today's full-quality
     runner: no difference."""
+    import dataclasses
     import pathlib
     import shutil
 
+    from dbpf_jax.agent import ADDED_NEUTRAL, DBPFConfig
     from dbpf_jax.experiments import builtin_configs, load_config
     from dbpf_jax.loop import make_batch_runner
     from dbpf_jax.results import settings_diff
@@ -176,9 +178,6 @@ def test_a_field_added_at_its_neutral_value_resumes_a_sweep_recorded_without_it(
     assert settings_diff(recorded, now.settings) == ["agent.env_brake: '(absent)' -> None",
                                                      "agent.env_weight: '(absent)' -> 5000.0"]
     assert settings_diff(recorded, now.settings, absent_as=now.settings_absent) == []
-    import dataclasses
-
-    from dbpf_jax.agent import ADDED_NEUTRAL, DBPFConfig
     assert set(ADDED_NEUTRAL) <= {f.name for f in dataclasses.fields(DBPFConfig)}  # no stale or misspelt name
 
 
