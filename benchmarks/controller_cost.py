@@ -7,8 +7,13 @@ per episode with their arithmetic intensity. The figures are those of the backen
 fusion; a GPU's fusion moves fewer bytes), so they bound the intensity rather than measure a GPU's traffic.
 
     python benchmarks/controller_cost.py --batch 8 --out benchmarks/results/cpu
+    python benchmarks/controller_cost.py --batch 500 --out DIR --hlo    # and the compiled program as text
+
+`--hlo` also writes the compiled module's text (controller_step_hlo.txt.gz: every fusion with its operands'
+shapes, layouts and source lines), to read which producers XLA fused into a costly kernel.
 """
 import argparse
+import gzip
 import json
 import sys
 import time
@@ -27,6 +32,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=8, help="episodes in the vmapped step (the costs are per episode)")
     ap.add_argument("--out", type=Path, required=True, help="folder for controller_cost.json")
+    ap.add_argument("--hlo", action="store_true", help="also write the compiled module as controller_step_hlo.txt.gz")
     a = ap.parse_args(argv)
     if a.batch < 1:
         raise SystemExit(f"--batch: allowed an integer >= 1; got {a.batch}")
@@ -57,6 +63,9 @@ def main(argv=None) -> int:
     print(json.dumps(res))
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "controller_cost.json").write_text(json.dumps(res, indent=1))
+    if a.hlo:
+        with gzip.open(a.out / "controller_step_hlo.txt.gz", "wt") as f:
+            f.write(compiled.as_text())
     return 0
 
 
