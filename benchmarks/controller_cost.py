@@ -8,9 +8,13 @@ fusion; a GPU's fusion moves fewer bytes), so they bound the intensity rather th
 
     python benchmarks/controller_cost.py --batch 8 --out benchmarks/results/cpu
     python benchmarks/controller_cost.py --batch 500 --out DIR --hlo    # and the compiled program as text
+    python benchmarks/controller_cost.py --batch 500 --out DIR --time 20    # and the step's run time
 
 `--hlo` also writes the compiled module's text (controller_step_hlo.txt.gz: every fusion with its operands'
-shapes, layouts and source lines), to read which producers XLA fused into a costly kernel.
+shapes, layouts and source lines), to read which producers XLA fused into a costly kernel. `--time REPS` runs the
+compiled step (no depth frame) REPS times on one concrete batch, every episode at its start (the arm at
+robot.Q_HOME, the marker seen, t = 3 s), blocked on the outputs: the median and best wall time, and the command's
+joint targets in controller_step_out.npz, to check that a changed program still computes the same commands.
 """
 import argparse
 import gzip
@@ -20,11 +24,15 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from dbpf_jax import agent, loop  # noqa: E402
+import numpy as np  # noqa: E402
+
+from _timing import timed  # noqa: E402
+from dbpf_jax import agent, loop, robot  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
@@ -33,9 +41,13 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=8, help="episodes in the vmapped step (the costs are per episode)")
     ap.add_argument("--out", type=Path, required=True, help="folder for controller_cost.json")
     ap.add_argument("--hlo", action="store_true", help="also write the compiled module as controller_step_hlo.txt.gz")
+    ap.add_argument("--time", type=int, default=0, metavar="REPS",
+                    help="also run the compiled step REPS times on concrete inputs (median and best wall time)")
     a = ap.parse_args(argv)
     if a.batch < 1:
         raise SystemExit(f"--batch: allowed an integer >= 1; got {a.batch}")
+    if a.time < 0:
+        raise SystemExit(f"--time: allowed an integer >= 0 (0: do not run the step); got {a.time}")
     B = a.batch
     ep = loop.Episodes(Cell("middle", 11, "cluttered", "constant", 0.08), "cpu", loop.LoopConfig.quality("full"))
     cfg = ep.cfg.agent
@@ -60,8 +72,22 @@ def main(argv=None) -> int:
     res = dict(benchmark="controller_cost", device=jax.devices()[0].device_kind, batch=B, compile_s=t_compile,
                mppi_samples=c.num_samples, mppi_horizon=c.horizon, camera=[W, H],
                flops_per_episode=flops / B, bytes_per_episode=nbytes / B, flops_per_byte=flops / nbytes)
-    print(json.dumps(res))
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.time:
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
+        q = jnp.tile(jnp.asarray(robot.Q_HOME, jnp.float32), (B, 1))
+        state = jax.jit(jax.vmap(init))(q, keys)
+        real = agent.DBPFObs(t=jnp.full(B, 3.0), q=q, qd=jnp.zeros_like(q), force=jnp.zeros(B),
+                             attached=jnp.zeros(B, bool), depth=jnp.zeros((B, H, W)),
+                             marker=jnp.tile(jnp.array([0.0, -0.5, 0.0]), (B, 1)), has_marker=jnp.ones(B, bool))
+        args = (state, real, jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), abl1),
+                jnp.asarray(False))
+        first_s, med, best = timed(compiled, *args, reps=a.time)
+        _, cmd = compiled(*args)
+        np.savez_compressed(a.out / "controller_step_out.npz",
+                            **{k: np.asarray(getattr(cmd, k)) for k in ("q", "qd", "mode", "d_dynamic", "cost")})
+        res.update(time_reps=a.time, first_call_s=first_s, median_ms=1e3 * med, min_ms=1e3 * best)
+    print(json.dumps(res))
     (a.out / "controller_cost.json").write_text(json.dumps(res, indent=1))
     if a.hlo:
         with gzip.open(a.out / "controller_step_hlo.txt.gz", "wt") as f:

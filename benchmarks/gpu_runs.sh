@@ -21,7 +21,8 @@
 #   precision benchmarks/matmul_precision.py: FK, spheres, TAMN and MPPI under the default matmul precision and
 #             "highest" (JAX_DEFAULT_MATMUL_PRECISION=float32 before a sweep or ab runs it in true float32)
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
-#             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz)
+#             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz; COST_TIME=REPS: and the
+#             step's run time at the episodes' start, with its commands in controller_step_out.npz)
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #   cache     Warp's kernel cache (~/.cache/warp) as $OUT/warp_cache.tar.xz, and the sizes of it and of JAX's
 #             cache in $OUT/cache_sizes.txt: run it last in a call after a sweep; carried back next session in
@@ -206,7 +207,8 @@ for stage in "$@"; do
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
-      python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT" ${COST_HLO:+--hlo} 2>&1 | tail -3 ;;
+      python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT" ${COST_HLO:+--hlo} \
+        ${COST_TIME:+--time $COST_TIME} 2>&1 | tail -3 ;;
     stability)
       python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
       JAX_ENABLE_X64=1 python3 benchmarks/mjx_stability.py --out "$OUT" --variants base \
