@@ -221,17 +221,41 @@ def self_distance(panda: Panda, x: jax.Array) -> jax.Array:
 # sample axis last, so every box is a few elementwise operations that vectorise along the samples.
 
 
+def _concrete(a: jax.Array) -> np.ndarray | None:
+    """a's values where they are known while tracing (a constant, not an argument of the traced function)."""
+    try:
+        return np.asarray(a)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def _axis_coord(R: jax.Array, R_np: np.ndarray | None, i: int, d: tuple) -> jax.Array:
+    """(R^T d)_i = sum_j R[j, i] d_j, left to right. With R known while tracing, the terms of a zero R[j, i] are
+    left out and a one's product is d_j itself: for finite d the same floats up to the sign of a zero (which the
+    |.| of the box SDF drops), and an axis-aligned box costs no multiply (XLA cannot drop x * 0 itself: inf * 0 is
+    NaN)."""
+    if R_np is None:
+        return R[0, i] * d[0] + R[1, i] * d[1] + R[2, i] * d[2]
+    terms = [d[j] if R_np[j, i] == 1.0 else R[j, i] * d[j] for j in range(3) if R_np[j, i] != 0.0]
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
 def scene_sdf_xyz(boxes: Cuboids, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
     """scene_sdf for points given as coordinate arrays x, y, z (one shape) -> that shape; FAR if empty."""
     if boxes.n == 0:
         return jnp.full(jnp.shape(x), FAR, jnp.result_type(x))
+    R_all = _concrete(boxes.R)
     out = None
     for k in range(boxes.n):  # unrolled over the (few) boxes
         c, h, R = boxes.centre[k], boxes.half[k], boxes.R[k]
-        dx, dy, dz = x - c[0], y - c[1], z - c[2]
-        qx = jnp.abs(R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz) - h[0]  # |R^T (p - c)| - half
-        qy = jnp.abs(R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz) - h[1]
-        qz = jnp.abs(R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz) - h[2]
+        d = (x - c[0], y - c[1], z - c[2])
+        R_np = None if R_all is None else R_all[k]
+        qx = jnp.abs(_axis_coord(R, R_np, 0, d)) - h[0]  # |R^T (p - c)| - half
+        qy = jnp.abs(_axis_coord(R, R_np, 1, d)) - h[1]
+        qz = jnp.abs(_axis_coord(R, R_np, 2, d)) - h[2]
         ox, oy, oz = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0), jnp.maximum(qz, 0.0)
         d = jnp.sqrt(ox * ox + oy * oy + oz * oz) + jnp.minimum(jnp.maximum(jnp.maximum(qx, qy), qz), 0.0)
         out = d if out is None else jnp.minimum(out, d)

@@ -55,6 +55,43 @@ def test_bin_sdf_at_pose_matches_moved_cuboids():
     assert (ref < 0).any() and (ref > 0).any()
 
 
+def test_known_rotations_skip_zero_terms_with_the_same_floats():
+    """scene_sdf_xyz with the boxes' rotations known while tracing (constants) leaves out R's zero entries: the
+    same floats as the full formula R^T (p - c) on the same constants, as with R traced (the general path) where R
+    has zeros, close to a float64 NumPy reference, and 9 fewer multiplies an axis-aligned box."""
+    R90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # a signed permutation
+    Rs = np.stack([np.eye(3), R90, rot([0.3, -0.5, 1.0], 0.7)])
+    c = np.array([[0.2, -0.1, 0.4], [0.0, 0.3, 0.1], [-0.2, 0.0, 0.3]])
+    h = np.array([[0.3, 0.2, 0.1], [0.05, 0.2, 0.15], [0.1, 0.1, 0.2]])
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.6, 0.8, (3, 2000)).astype(np.float32)
+    for k in range(3):
+        boxes = collision.make_cuboids(c[k:k + 1], h[k:k + 1], Rs[k:k + 1])
+        known = np.asarray(jax.jit(lambda x, y, z: collision.scene_sdf_xyz(boxes, x, y, z))(*pts))
+
+        def full(x, y, z, R=boxes.R[0], c=boxes.centre[0], h=boxes.half[0]):  # every term, R a constant
+            dx, dy, dz = x - c[0], y - c[1], z - c[2]
+            q = [jnp.abs(R[0, i] * dx + R[1, i] * dy + R[2, i] * dz) - h[i] for i in range(3)]
+            o = [jnp.maximum(v, 0.0) for v in q]
+            return jnp.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]) + jnp.minimum(
+                jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
+
+        np.testing.assert_array_equal(known, np.asarray(jax.jit(full)(*pts)))
+        if k < 2:  # R traced: a general rotation differs in the last bit from its constants (as before the skip)
+            np.testing.assert_array_equal(known, np.asarray(jax.jit(collision.scene_sdf_xyz)(boxes, *pts)))
+        q = np.abs((pts.T.astype(np.float64) - c[k]) @ Rs[k]) - h[k]  # R^T (p - c), row-wise
+        ref = np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
+        np.testing.assert_allclose(known, ref, atol=2e-6)
+    eye = collision.make_cuboids(c[:2], h[:2])
+    spec = jax.ShapeDtypeStruct((8,), jnp.float32)
+
+    def n_mul(f, *args):
+        return jax.jit(f).lower(*args).as_text().count("stablehlo.multiply")
+
+    assert n_mul(lambda x, y, z: collision.scene_sdf_xyz(eye, x, y, z), spec, spec, spec) == \
+        n_mul(collision.scene_sdf_xyz, eye, spec, spec, spec) - 9 * 2
+
+
 def test_sdf_gradient_matches_finite_differences():
     R = rot([1.0, 2.0, 0.5], -0.4)
     boxes = collision.make_cuboids([[0.1, 0.0, 0.2], [0.5, 0.3, 0.0]], [[0.2, 0.1, 0.15], [0.05, 0.3, 0.1]],
