@@ -72,6 +72,9 @@
 # On an H100, 2026-12-23 (no .warpcache carried; the machine had kept an earlier loan's install): `warp ab`, one
 # cell of 100 pairs, 274 s (setup 59 s); 100 pairs then 200 of another cell, 326 s; 200 pairs and two traced
 # profiles (PROFILE_TRACE=1 LOOP_BATCHES=500, command buffers on and off) 524 s; 100 pairs 99-158 s a call.
+# On a fresh H200, 2026-12-23 14:58: the install and three `cost` runs (COST_HLO=1 COST_TIME=20, three copies of
+# a source file) 105 s of wall, about 190 s of device time with the start; `warp ab`, one cell of 100 pairs, 235 s
+# (setup 39 s, no .warpcache).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
