@@ -13,8 +13,9 @@ fusion; a GPU's fusion moves fewer bytes), so they bound the intensity rather th
 `--hlo` also writes the compiled module's text (controller_step_hlo.txt.gz: every fusion with its operands'
 shapes, layouts and source lines), to read which producers XLA fused into a costly kernel. `--time REPS` runs the
 compiled step (no depth frame) REPS times on one concrete batch, every episode at its start (the arm at
-robot.Q_HOME, the marker seen, t = 3 s), blocked on the outputs: the median and best wall time, and the command's
-joint targets in controller_step_out.npz, to check that a changed program still computes the same commands.
+robot.Q_HOME, the marker seen, t = 3 s), blocked on the outputs: the median and best wall time, and the commands'
+joint targets, modes, d_dynamic and cost terms in controller_step_out.npz, to check that a changed program still
+computes the same commands.
 """
 import argparse
 import gzip

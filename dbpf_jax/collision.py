@@ -251,11 +251,11 @@ def scene_sdf_xyz(boxes: Cuboids, x: jax.Array, y: jax.Array, z: jax.Array) -> j
     out = None
     for k in range(boxes.n):  # unrolled over the (few) boxes
         c, h, R = boxes.centre[k], boxes.half[k], boxes.R[k]
-        d = (x - c[0], y - c[1], z - c[2])
+        rel = (x - c[0], y - c[1], z - c[2])
         R_np = None if R_all is None else R_all[k]
-        qx = jnp.abs(_axis_coord(R, R_np, 0, d)) - h[0]  # |R^T (p - c)| - half
-        qy = jnp.abs(_axis_coord(R, R_np, 1, d)) - h[1]
-        qz = jnp.abs(_axis_coord(R, R_np, 2, d)) - h[2]
+        qx = jnp.abs(_axis_coord(R, R_np, 0, rel)) - h[0]  # |R^T (p - c)| - half
+        qy = jnp.abs(_axis_coord(R, R_np, 1, rel)) - h[1]
+        qz = jnp.abs(_axis_coord(R, R_np, 2, rel)) - h[2]
         ox, oy, oz = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0), jnp.maximum(qz, 0.0)
         d = jnp.sqrt(ox * ox + oy * oy + oz * oz) + jnp.minimum(jnp.maximum(jnp.maximum(qx, qy), qz), 0.0)
         out = d if out is None else jnp.minimum(out, d)
