@@ -234,13 +234,10 @@ def _axis_coord(R: jax.Array, R_np: np.ndarray | None, i: int, d: tuple) -> jax.
     left out and a one's product is d_j itself: for finite d the same floats up to the sign of a zero (which the
     |.| of the box SDF drops), and an axis-aligned box costs no multiply (XLA cannot drop x * 0 itself: inf * 0 is
     NaN)."""
-    if R_np is None:
-        return R[0, i] * d[0] + R[1, i] * d[1] + R[2, i] * d[2]
-    terms = [d[j] if R_np[j, i] == 1.0 else R[j, i] * d[j] for j in range(3) if R_np[j, i] != 0.0]
-    out = terms[0]
-    for t in terms[1:]:
-        out = out + t
-    return out
+    known = R_np is not None
+    terms = [d[j] if known and R_np[j, i] == 1.0 else R[j, i] * d[j]
+             for j in range(3) if not known or R_np[j, i] != 0.0]
+    return sum(terms[1:], terms[0])
 
 
 def scene_sdf_xyz(boxes: Cuboids, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
