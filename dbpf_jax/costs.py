@@ -92,6 +92,23 @@ def _apply(R: jax.Array, v: jax.Array) -> jax.Array:
     return sum(R[:, c, :] * v[c] for c in range(3))
 
 
+def sphere_centres(link: np.ndarray, C: jax.Array, R_all: jax.Array, p_all: jax.Array) -> jax.Array:
+    """The collision spheres' centres in the world: x_s = R_l(s) c_s + p_l(s) for sphere s on link l(s).
+
+    One formula for all spheres, each one's link frame gathered by the constant index `link`: the per-link loop
+    joined by a concatenate along the spheres (the minor axis of the bin SDF's fused GPU kernel) that it replaced
+    gives the same floats and took 22 % more of the GPU's controller step (H200, 500 episodes, benchmarks/README.md).
+
+    Args:
+        link: (S,) each sphere's link, a concrete index into the frames; C: (S, 3) the centres in their link's frame.
+        R_all, p_all: (L, 3, 3, N), (L, 3, N) the link frames.
+    Returns:
+        (3, S, N).
+    """
+    R_s, p_s = R_all[link], p_all[link]  # (S, 3, 3, N), (S, 3, N)
+    return jnp.stack([sum(R_s[:, a, k] * C[:, k, None] for k in range(3)) + p_s[:, a] for a in range(3)])
+
+
 def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
     """Forward kinematics, tool velocity J_lin(q) qd and sphere centres, batch axes last.
 
@@ -101,7 +118,7 @@ def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
     the CPU).
 
     Args:
-        panda: the model; sphere_link must be sorted.
+        panda: the model.
         q, qd: (7, ...) joint positions and velocities (joint axis first).
     """
     shape = q.shape[1:]
@@ -135,17 +152,7 @@ def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
     v_tool = jnp.sum(jnp.cross(z, r, axis=1) * qdf[:, None, :], axis=0)  # (3, N)
     R_all = jnp.concatenate([R0[None], Rs, R8[None]])  # (9, 3, 3, N)
     p_all = jnp.concatenate([p0[None], ps, p8[None]])  # (9, 3, N)
-    link = np.asarray(panda.sphere_link)
-    if np.any(np.diff(link) < 0):
-        raise ValueError("Panda.sphere_link must be sorted by link")
-    centres = panda.sphere_center.astype(dtype)
-    sph = []
-    for l in np.unique(link):  # per link: (3, m, N) for its m spheres
-        lo, hi = np.searchsorted(link, l), np.searchsorted(link, l, side="right")
-        C = centres[lo:hi]  # (m, 3)
-        sph.append(jnp.stack([sum(R_all[l, a, k][None] * C[:, k, None] for k in range(3)) + p_all[l, a][None]
-                              for a in range(3)]))
-    spheres = jnp.concatenate(sph, axis=1)  # (3, S, N)
+    spheres = sphere_centres(np.asarray(panda.sphere_link), panda.sphere_center.astype(dtype), R_all, p_all)
     return ArmState(R_tool=R_tool.reshape((3, 3) + shape), p_tool=p_tool.reshape((3,) + shape),
                     v_tool=v_tool.reshape((3,) + shape), spheres=spheres.reshape((3, -1) + shape))
 

@@ -129,6 +129,36 @@ def test_coordinate_array_kinematics_match_robot(panda):
     np.testing.assert_allclose(d_blocks, d_pairs, atol=2e-6)
 
 
+
+def test_sphere_centres_keep_the_per_link_floats(panda):
+    """costs.sphere_centres (one formula, each sphere's link frame gathered) against the form it replaced: the
+    spheres grouped by link, each group's centres from its frame, the groups joined; the same floats, bit for bit,
+    and the float64 NumPy product within float32 rounding."""
+    rng = np.random.default_rng(5)
+    link, C = np.asarray(panda.sphere_link), np.asarray(panda.sphere_center, np.float32)
+    assert np.all(np.diff(link) >= 0) and len(np.unique(link)) == 9
+    n = 200
+    R_all = np.stack([np.stack([rot(rng.normal(size=3), rng.uniform(-3, 3)) for _ in range(n)], -1)
+                      for _ in range(9)]).astype(np.float32)  # (9, 3, 3, n)
+    p_all = rng.uniform(-1, 1, (9, 3, n)).astype(np.float32)
+
+    def per_link(R_all, p_all):
+        groups = []
+        for l in np.unique(link):
+            m = C[link == l]
+            groups.append(jnp.stack([sum(R_all[l, a, k][None] * m[:, k, None] for k in range(3)) + p_all[l, a][None]
+                                     for a in range(3)]))
+        return jnp.concatenate(groups, axis=1)
+
+    got = np.asarray(jax.jit(lambda R, p: costs.sphere_centres(link, jnp.asarray(C), R, p))(R_all, p_all))
+    ref = np.asarray(jax.jit(per_link)(R_all, p_all))
+    assert got.shape == (3, len(link), n)
+    np.testing.assert_array_equal(got, ref)
+    f64 = np.einsum("sabn,sb->asn", R_all[link].astype(np.float64), C.astype(np.float64)) + np.moveaxis(
+        p_all[link], 0, 1)
+    np.testing.assert_allclose(got, f64, atol=1e-6)
+
+
 def _sphere_mjcf(panda) -> str:
     """The Panda chain from the model's joint origins, with one sphere geom per collision sphere."""
     def pose_attr(T):
