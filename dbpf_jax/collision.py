@@ -221,7 +221,7 @@ def self_distance(panda: Panda, x: jax.Array) -> jax.Array:
 # sample axis last, so every box is a few elementwise operations that vectorise along the samples.
 
 
-def _concrete(a: jax.Array) -> np.ndarray | None:
+def concrete(a: jax.Array) -> np.ndarray | None:
     """a's values where they are known while tracing (a constant, not an argument of the traced function)."""
     try:
         return np.asarray(a)
@@ -244,7 +244,7 @@ def scene_sdf_xyz(boxes: Cuboids, x: jax.Array, y: jax.Array, z: jax.Array) -> j
     """scene_sdf for points given as coordinate arrays x, y, z (one shape) -> that shape; FAR if empty."""
     if boxes.n == 0:
         return jnp.full(jnp.shape(x), FAR, jnp.result_type(x))
-    R_all = _concrete(boxes.R)
+    R_all = concrete(boxes.R)
     out = None
     for k in range(boxes.n):  # unrolled over the (few) boxes
         c, h, R = boxes.centre[k], boxes.half[k], boxes.R[k]

@@ -109,6 +109,27 @@ def sphere_centres(link: np.ndarray, C: jax.Array, R_all: jax.Array, p_all: jax.
     return jnp.stack([sum(R_s[:, a, k] * C[:, k, None] for k in range(3)) + p_s[:, a] for a in range(3)])
 
 
+def joint_axes(R: jax.Array, u: jax.Array) -> jax.Array:
+    """z_j = R_j u_j, each joint's axis in the world, for frames R (J, 3, 3, N) and axes u (J, 3) -> (J, 3, N).
+
+    A left-to-right sum of R's columns scaled by u's entries. With u known while tracing, a column whose entries of
+    u are all zero is left out and one whose entries are all one is the column itself, so the Panda's axes (all z)
+    make z_j R_j's third column, with no arithmetic; for finite R the same floats as the product (up to the sign
+    of a zero). The einsum it replaced was a GEMM kernel of its own on the GPU (gemm_fusion_dot.107, 3.0 ms of the
+    H100's 53.6 ms controller step, benchmarks/README.md), which wrote z for the cross products to read back.
+    """
+    u_np = collision.concrete(u)
+    terms = []
+    for b in range(3):
+        if u_np is not None and np.all(u_np[:, b] == 0.0):
+            continue
+        col = R[:, :, b, :]
+        terms.append(col if u_np is not None and np.all(u_np[:, b] == 1.0) else col * u[:, b, None, None])
+    if not terms:
+        raise ValueError("u: allowed joint axes with a nonzero entry; got all zero")
+    return sum(terms[1:], terms[0])
+
+
 def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
     """Forward kinematics, tool velocity J_lin(q) qd and sphere centres, batch axes last.
 
@@ -147,7 +168,7 @@ def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
     R8, p8 = _rotate(R7, Tf[:3, :3]), _apply(R7, Tf[:3, 3]) + p7
     R_tool, p_tool = _rotate(R8, Tt[:3, :3]), _apply(R8, Tt[:3, 3]) + p8
     # J_lin qd = sum_i qd_i z_i x (p_tool - o_i), z_i = R_i u_i the world axis of joint i
-    z = jnp.einsum("jabn,jb->jan", Rs, panda.axis.astype(dtype))  # (7, 3, N)
+    z = joint_axes(Rs, panda.axis.astype(dtype))  # (7, 3, N)
     r = p_tool[None] - ps  # (7, 3, N)
     v_tool = jnp.sum(jnp.cross(z, r, axis=1) * qdf[:, None, :], axis=0)  # (3, N)
     R_all = jnp.concatenate([R0[None], Rs, R8[None]])  # (9, 3, 3, N)

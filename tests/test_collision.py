@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 
 from dbpf_jax import bins, collision, costs, robot
 
@@ -128,6 +129,27 @@ def test_coordinate_array_kinematics_match_robot(panda):
     d_blocks = np.asarray(jax.jit(lambda s: collision.self_distance_xyz(panda, *s))(arm.spheres))
     np.testing.assert_allclose(d_blocks, d_pairs, atol=2e-6)
 
+
+
+def test_joint_axes_are_the_frames_columns(panda):
+    """costs.joint_axes against the product it replaced: the Panda's axes (all z, known while tracing) give the
+    frames' third columns bit for bit, with no arithmetic; general and traced axes match float64 NumPy."""
+    rng = np.random.default_rng(6)
+    R = np.stack([np.stack([rot(rng.normal(size=3), rng.uniform(-3, 3)) for _ in range(50)], -1)
+                  for _ in range(7)]).astype(np.float32)  # (7, 3, 3, 50)
+    axis = np.asarray(panda.axis, np.float32)
+    assert np.all(axis == [0.0, 0.0, 1.0])
+    got = np.asarray(jax.jit(lambda R: costs.joint_axes(R, jnp.asarray(axis)))(R))
+    np.testing.assert_array_equal(got, R[:, :, 2])
+    np.testing.assert_array_equal(got, np.asarray(jax.jit(lambda R: jnp.einsum("jabn,jb->jan", R, axis))(R)))
+    u = rng.normal(size=(7, 3)).astype(np.float32)
+    u[2, 0] = 0.0  # a zero in a column that others fill
+    ref = np.einsum("jabn,jb->jan", R.astype(np.float64), u.astype(np.float64))
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda R: costs.joint_axes(R, jnp.asarray(u)))(R)), ref,
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.jit(costs.joint_axes)(R, u)), ref, atol=1e-6)
+    with pytest.raises(ValueError, match="u: allowed"):
+        costs.joint_axes(jnp.asarray(R), jnp.zeros((7, 3)))
 
 
 def test_sphere_centres_keep_the_per_link_floats(panda):
