@@ -9,6 +9,7 @@ chunks after one warm-up chunk; the clock stops on jax.block_until_ready.
 
     python benchmarks/closed_loop.py --out results/           # CPU sizes: batch 1, 2; fast controller, 1 object
     python benchmarks/closed_loop.py --out results/ --full    # GPU sizes: batch 64 .. 4096; full controller, 11 objects
+    python benchmarks/closed_loop.py --out results/ --full --variant self_chain    # a candidate form (_variants.py)
 """
 
 from __future__ import annotations
@@ -24,9 +25,12 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+
+import _variants  # noqa: E402
 
 from dbpf_jax import loop, loop_mjx  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
@@ -84,8 +88,11 @@ def main(argv=None):
     ap.add_argument("--chunks", type=int, default=None, help="timed chunks of chunk_ticks ticks (default 4 / 1)")
     ap.add_argument("--chunk-ticks", type=int, default=None, help="ticks per jitted call (default 50 / 5)")
     ap.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax", help="MJX's JAX or Warp implementation")
+    ap.add_argument("--variant", default="base", choices=sorted(_variants.VARIANTS),
+                    help="the controller's form: base (as committed) or a candidate of _variants.py")
     ap.add_argument("--out", type=Path, help="directory for closed_loop.json")
     a = ap.parse_args(argv)
+    _variants.apply(a.variant)
     if a.full:
         cell, lc = Cell("middle", 11, "cluttered", "constant", 0.08), loop.LoopConfig.quality("full")
         batches, chunks, chunk_ticks = a.batches or [64, 256, 1024, 4096], a.chunks or 4, a.chunk_ticks or 50
@@ -101,7 +108,8 @@ def main(argv=None):
     c = lc.agent
     res = dict(benchmark="closed_loop", device=f"{dev.platform}:{dev.device_kind}", n_devices=len(jax.devices()),
                host=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
-               load_avg=os.getloadavg(), full=a.full, mjx_impl=a.mjx_impl, cell=dataclasses.asdict(cell),
+               load_avg=os.getloadavg(), full=a.full, mjx_impl=a.mjx_impl, variant=a.variant,
+               cell=dataclasses.asdict(cell),
                camera=[c.intr.width, c.intr.height], mppi_samples=c.controller.mppi.num_samples,
                mppi_horizon=c.controller.mppi.horizon, build_s=t_build, rows=rows)
     if a.out:

@@ -9,13 +9,15 @@ fusion; a GPU's fusion moves fewer bytes), so they bound the intensity rather th
     python benchmarks/controller_cost.py --batch 8 --out benchmarks/results/cpu
     python benchmarks/controller_cost.py --batch 500 --out DIR --hlo    # and the compiled program as text
     python benchmarks/controller_cost.py --batch 500 --out DIR --time 20    # and the step's run time
+    python benchmarks/controller_cost.py --batch 500 --out DIR --time 20 --variant self_chain    # a candidate form
 
 `--hlo` also writes the compiled module's text (controller_step_hlo.txt.gz: every fusion with its operands'
 shapes, layouts and source lines), to read which producers XLA fused into a costly kernel. `--time REPS` runs the
 compiled step (no depth frame) REPS times on one concrete batch, every episode at its start (the arm at
 robot.Q_HOME, the marker seen, t = 3 s), blocked on the outputs: the median and best wall time, and the commands'
 joint targets, modes, d_dynamic and cost terms in controller_step_out.npz, to check that a changed program still
-computes the same commands.
+computes the same commands. `--variant` compiles one of _variants.VARIANTS in place of the committed form (the
+same floats in another program; `--compare DIR` then checks its commands bit for bit against another run's).
 """
 import argparse
 import gzip
@@ -32,6 +34,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import _variants  # noqa: E402
 from _timing import timed  # noqa: E402
 from dbpf_jax import agent, loop, robot  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
@@ -44,11 +47,20 @@ def main(argv=None) -> int:
     ap.add_argument("--hlo", action="store_true", help="also write the compiled module as controller_step_hlo.txt.gz")
     ap.add_argument("--time", type=int, default=0, metavar="REPS",
                     help="also run the compiled step REPS times on concrete inputs (median and best wall time)")
+    ap.add_argument("--variant", default="base", choices=sorted(_variants.VARIANTS),
+                    help="the controller's form to compile: base (as committed) or a candidate of _variants.py")
+    ap.add_argument("--compare", type=Path, metavar="DIR",
+                    help="with --time: check the commands bit for bit against DIR/controller_step_out.npz")
     a = ap.parse_args(argv)
     if a.batch < 1:
         raise SystemExit(f"--batch: allowed an integer >= 1; got {a.batch}")
     if a.time < 0:
         raise SystemExit(f"--time: allowed an integer >= 0 (0: do not run the step); got {a.time}")
+    if a.compare is not None and not a.time:
+        raise SystemExit("--compare: allowed only with --time REPS (the commands are those of a timed run)")
+    if a.compare is not None and not (a.compare / "controller_step_out.npz").is_file():
+        raise SystemExit(f"--compare: allowed a folder holding controller_step_out.npz; got {a.compare}")
+    _variants.apply(a.variant)
     B = a.batch
     ep = loop.Episodes(Cell("middle", 11, "cluttered", "constant", 0.08), "cpu", loop.LoopConfig.quality("full"))
     cfg = ep.cfg.agent
@@ -70,7 +82,8 @@ def main(argv=None) -> int:
     ca = ca[0] if isinstance(ca, list) else ca
     flops, nbytes = float(ca["flops"]), float(ca["bytes accessed"])
     c = cfg.controller.mppi
-    res = dict(benchmark="controller_cost", device=jax.devices()[0].device_kind, batch=B, compile_s=t_compile,
+    res = dict(benchmark="controller_cost", variant=a.variant, device=jax.devices()[0].device_kind, batch=B,
+               compile_s=t_compile,
                mppi_samples=c.num_samples, mppi_horizon=c.horizon, camera=[W, H],
                flops_per_episode=flops / B, bytes_per_episode=nbytes / B, flops_per_byte=flops / nbytes)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -85,9 +98,16 @@ def main(argv=None) -> int:
                 jnp.asarray(False))
         first_s, med, best = timed(compiled, *args, reps=a.time)
         _, cmd = compiled(*args)
-        np.savez_compressed(a.out / "controller_step_out.npz",
-                            **{k: np.asarray(getattr(cmd, k)) for k in ("q", "qd", "mode", "d_dynamic", "cost")})
+        out = {k: np.asarray(getattr(cmd, k)) for k in ("q", "qd", "mode", "d_dynamic", "cost")}
+        np.savez_compressed(a.out / "controller_step_out.npz", **out)
         res.update(time_reps=a.time, first_call_s=first_s, median_ms=1e3 * med, min_ms=1e3 * best)
+        if a.compare is not None:
+            ref = np.load(a.compare / "controller_step_out.npz")
+            res["compare"] = str(a.compare)
+            res["same_bits"] = {k: bool(ref[k].shape == v.shape and np.array_equal(ref[k], v, equal_nan=True))
+                                for k, v in out.items()}
+            res["max_abs_diff"] = {k: float(np.max(np.abs(ref[k].astype(np.float64) - v), initial=0.0))
+                                   for k, v in out.items() if ref[k].shape == v.shape}
     print(json.dumps(res))
     (a.out / "controller_cost.json").write_text(json.dumps(res, indent=1))
     if a.hlo:

@@ -20,9 +20,12 @@
 #             without warp-clang.so, Warp's CPU compiler, which a CUDA device never loads (2 calls)
 #   precision benchmarks/matmul_precision.py: FK, spheres, TAMN and MPPI under the default matmul precision and
 #             "highest" (JAX_DEFAULT_MATMUL_PRECISION=float32 before a sweep or ab runs it in true float32)
+#   loopvar   benchmarks/closed_loop.py --full under each of LOOP_VARIANTS (benchmarks/_variants.py), 1,024 episodes
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
 #             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz; COST_TIME=REPS: and the
-#             step's run time at the episodes' start, with its commands in controller_step_out.npz)
+#             step's run time at the episodes' start, with its commands in controller_step_out.npz;
+#             COST_VARIANTS="base self_chain ...": each of benchmarks/_variants.py's forms in its own process, one
+#             after the other, into $OUT/cost_NAME/, each one's commands compared bit for bit with the first's)
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #   cache     Warp's kernel cache (~/.cache/warp) as $OUT/warp_cache.tar.xz, and the sizes of it and of JAX's
 #             cache in $OUT/cache_sizes.txt: run it last in a call after a sweep; carried back next session in
@@ -218,11 +221,29 @@ for stage in "$@"; do
       python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} --chunks 2 \
         --out "$OUT" >> "$OUT/profile.log" 2>&1
       grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;
+    loopvar)  # closed_loop.py --full at each of LOOP_VARIANTS (default "base self_chain"; benchmarks/_variants.py),
+      # one process each, one after the other, at VARIANT_BATCHES episodes (default 1024; 200 ticks), into
+      # $OUT/loop_NAME/closed_loop.json, rows to $OUT/loopvar.log as they are measured
+      for v in ${LOOP_VARIANTS:-base self_chain}; do
+        python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --variant "$v" \
+          --batches ${VARIANT_BATCHES:-1024} --out "$OUT/loop_$v" >> "$OUT/loopvar.log" 2>&1
+      done
+      grep -E '^\{|Error' "$OUT/loopvar.log" | tail -12 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
-      python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT" ${COST_HLO:+--hlo} \
-        ${COST_TIME:+--time $COST_TIME} 2>&1 | tail -3 ;;
+      if [ -z "${COST_VARIANTS:-}" ]; then
+        python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT" ${COST_HLO:+--hlo} \
+          ${COST_TIME:+--time $COST_TIME} 2>&1 | tail -3
+      else
+        first=""
+        for v in $COST_VARIANTS; do
+          python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT/cost_$v" --variant "$v" \
+            ${COST_HLO:+--hlo} ${COST_TIME:+--time $COST_TIME} \
+            ${first:+${COST_TIME:+--compare "$OUT/cost_$first"}} 2>&1 | tail -3
+          first=${first:-$v}
+        done
+      fi ;;
     stability)
       python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
       JAX_ENABLE_X64=1 python3 benchmarks/mjx_stability.py --out "$OUT" --variants base \

@@ -130,24 +130,15 @@ def joint_axes(R: jax.Array, u: jax.Array) -> jax.Array:
     return sum(terms[1:], terms[0])
 
 
-def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
-    """Forward kinematics, tool velocity J_lin(q) qd and sphere centres, batch axes last.
+def link_frames(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
+    """The 7 joints' link frames from the base frame R0 (3, 3, N), p0 (3, N) at joint positions qf (7, N) ->
+    ((R7, p7), (Rs (7, 3, 3, N), ps (7, 3, N))): the last frame, and all seven stacked.
 
-    The joint chain is a `lax.scan` over the 7 joints whose carry is the link frame as arrays (3, 3, N) and
-    (3, N): each joint is a handful of elementwise operations over all N states, and every link frame is
-    materialised once (an unrolled chain let XLA fuse the whole chain into every consumer, 10-30x slower on
-    the CPU).
-
-    Args:
-        panda: the model.
-        q, qd: (7, ...) joint positions and velocities (joint axis first).
+    A `lax.scan` over the joints whose carry is the link frame as arrays: each joint is a handful of elementwise
+    operations over all N states, and every link frame is materialised once (an unrolled chain let XLA fuse the
+    whole chain into every consumer, 10-30x slower on the CPU).
     """
-    shape = q.shape[1:]
-    qf, qdf = q.reshape(7, -1), qd.reshape(7, -1)  # (7, N)
-    n = qf.shape[1]
     dtype = qf.dtype
-    R0 = jnp.broadcast_to(panda.T_world_base[:3, :3, None].astype(dtype), (3, 3, n))
-    p0 = jnp.broadcast_to(panda.T_world_base[:3, 3, None].astype(dtype), (3, n))
 
     def joint(carry, x):
         R, p = carry
@@ -163,7 +154,25 @@ def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
         return (R, p), (R, p)
 
     xs = (panda.T_parent_joint[:7].astype(dtype), panda.axis.astype(dtype), jnp.cos(qf), jnp.sin(qf))
-    (R7, p7), (Rs, ps) = jax.lax.scan(joint, (R0, p0), xs)  # Rs (7, 3, 3, N), ps (7, 3, N)
+    return jax.lax.scan(joint, (R0, p0), xs)
+
+
+def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
+    """Forward kinematics, tool velocity J_lin(q) qd and sphere centres, batch axes last.
+
+    The joint chain is link_frames' scan.
+
+    Args:
+        panda: the model.
+        q, qd: (7, ...) joint positions and velocities (joint axis first).
+    """
+    shape = q.shape[1:]
+    qf, qdf = q.reshape(7, -1), qd.reshape(7, -1)  # (7, N)
+    n = qf.shape[1]
+    dtype = qf.dtype
+    R0 = jnp.broadcast_to(panda.T_world_base[:3, :3, None].astype(dtype), (3, 3, n))
+    p0 = jnp.broadcast_to(panda.T_world_base[:3, 3, None].astype(dtype), (3, n))
+    (R7, p7), (Rs, ps) = link_frames(panda, qf, R0, p0)  # Rs (7, 3, 3, N), ps (7, 3, N)
     Tf, Tt = panda.T_parent_joint[7].astype(dtype), panda.T_flange_tool.astype(dtype)
     R8, p8 = _rotate(R7, Tf[:3, :3]), _apply(R7, Tf[:3, 3]) + p7
     R_tool, p_tool = _rotate(R8, Tt[:3, :3]), _apply(R8, Tt[:3, 3]) + p8

@@ -1,0 +1,136 @@
+"""Candidate forms of the controller's kernels, to time against the committed program on a GPU in one call.
+
+A variant replaces one function of dbpf_jax by another that computes the same floats in a different shape of
+program (the GPU's fusion, not the arithmetic, is what changes), so a benchmark can compile and time it beside
+the committed program without a second copy of the tree on the device:
+
+    python benchmarks/controller_cost.py --variant self_chain --time 20 --out DIR
+    python benchmarks/closed_loop.py --full --mjx-impl warp --variant self_chain --out DIR
+
+`apply(name)` must run before the controller is traced (the callers look the functions up on their module at
+trace time). The variant that wins on the GPU moves into dbpf_jax and leaves this file; one that loses is removed
+with a line in benchmarks/README.md. tests/test_collision.py checks each variant's floats against the library's.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dbpf_jax import collision
+from dbpf_jax.robot import Panda
+
+
+def self_distance_chain(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
+    """collision.self_distance_xyz as one elementwise chain: a running minimum over the 384 sphere pairs one pair at
+    a time, no reduction over a block of spheres.
+
+    The committed form (each row of a link-pair block reduced over link B's spheres) compiles on the GPU to six
+    fusions (controller_step_hlo_h200_gather.txt.gz: four multi-output reductions of 8 rows, input_reduce_fusion.13-16;
+    a 20-row minimum, loop_minimum_fusion.1; the last 12 rows inside the horizon's cost reduce, loop_reduce_fusion.8),
+    each reading the wrist links' 24 sphere centres again from the centres'
+    arrays (3 x f32[500, 30, 500, 52] at 500 episodes, 1.56 GB a coordinate, the spheres minor), after another
+    fusion has copied the 64 rows' centres out to arrays of their own. A chain of `minimum`s is a loop fusion XLA
+    may take whole, reading each centre once. The minimum is exact, so the floats are the same (up to the sign of a
+    zero distance).
+    """
+    r = np.asarray(panda.sphere_radius)
+    out = None
+    for sa, sb in collision.pair_blocks(panda):
+        for a in range(sa.start, sa.stop):
+            for b in range(sb.start, sb.stop):
+                dx, dy, dz = x[a] - x[b], y[a] - y[b], z[a] - z[b]
+                d = jnp.sqrt(dx * dx + dy * dy + dz * dz) - (r[a] + r[b])
+                out = d if out is None else jnp.minimum(out, d)
+    return out
+
+
+def _self_chain() -> None:
+    collision.self_distance_xyz = self_distance_chain
+
+
+def apply(name: str) -> None:
+    """Install variant `name` (one of VARIANTS; "base" is the committed program)."""
+    if name not in VARIANTS:
+        raise ValueError(f"variant: allowed {sorted(VARIANTS)}; got {name!r}")
+    VARIANTS[name]()
+
+
+def _known_sum(terms):
+    """A left-to-right sum of (value, coefficient) terms with known coefficients: a zero's term left out, a one's
+    value as it is, a minus one's negated (the same floats as the products, up to the sign of a zero)."""
+    out = []
+    for v, k in terms:
+        if k is None or k == 0.0:
+            continue
+        out.append(v if k == 1.0 else -v if k == -1.0 else v * k)
+    return sum(out[1:], out[0]) if out else None
+
+
+def link_frames_unrolled(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
+    """costs.link_frames as an unrolled chain with the joints' fixed transforms and axes folded in while tracing.
+
+    The committed scan runs on the GPU as a while loop whose every joint reads and copies its carry, slices the
+    joint's transform out of a stacked constant (so none of its zeros is known to XLA) and writes its frame into
+    the stacked outputs (input_concatenate_fusion.4, a copy and two dynamic-update-slices a joint; 5.2 ms of the
+    H100's 54 ms controller step on 2026-12-23 12:12, and 1.2 ms more to transpose the stacked frames). Unrolled,
+    the Panda's joint rotations (signed permutations but for 6e-17 terms) and axes (all z) drop their zero terms,
+    and the whole chain is one fusion that writes the seven stacked frames once, behind an optimization barrier so
+    that their consumers (sphere centres, tool frame, joint axes) read them rather than recompute the chain. The
+    same products in the same order with the zero terms left out, but not the same floats: the compiler contracts
+    a multiply and an add into one rounding (FMA) where the chain's shape lets it, so frames differ from the scan's
+    in the last bit or two (1.2e-7 at most on the CPU; the controller's commands by 7e-8 at batch 16).
+    """
+    dtype = qf.dtype
+    T = collision.concrete(panda.T_parent_joint)
+    u_all = collision.concrete(panda.axis)
+    if T is None or u_all is None:
+        raise ValueError("panda: allowed a concrete model (T_parent_joint and axis known while tracing)")
+    T, u_all = T.astype(dtype), u_all.astype(dtype)
+    cq, sq = jnp.cos(qf), jnp.sin(qf)
+    R = [[R0[a, b] for b in range(3)] for a in range(3)]
+    p = [p0[a] for a in range(3)]
+    Rs, ps = [], []
+    for j in range(7):
+        M, t, u, c, s = T[j, :3, :3], T[j, :3, 3], u_all[j], cq[j], sq[j]
+        moved = [_known_sum([(R[a][k], t[k]) for k in range(3)]) for a in range(3)]
+        p = [p[a] if moved[a] is None else moved[a] + p[a] for a in range(3)]
+        RA = [[_known_sum([(R[a][k], M[k, b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+        v = 1.0 - c
+
+        def off(a, b, k, sign):  # u_a u_b v + sign * u_k s, the (a, b) entry of Rodrigues' R_j (a != b)
+            uu = u[a] * u[b]
+            first = None if uu == 0.0 else v if uu == 1.0 else uu * v
+            second = None if u[k] == 0.0 else s if u[k] == 1.0 else u[k] * s
+            if second is None:
+                return first
+            if first is None:
+                return second if sign > 0 else -second
+            return first + second if sign > 0 else first - second
+
+        def diag(a):  # c + u_a u_a v
+            uu = u[a] * u[a]
+            return c if uu == 0.0 else c + v if uu == 1.0 else c + uu * v
+
+        Rj = [[diag(0), off(0, 1, 2, -1), off(0, 2, 1, 1)],
+              [off(1, 0, 2, 1), diag(1), off(1, 2, 0, -1)],
+              [off(2, 0, 1, -1), off(2, 1, 0, 1), diag(2)]]
+        R = [[_traced_sum([(RA[a][k], Rj[k][b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+        Rs.append(jnp.stack([jnp.stack(row) for row in R]))
+        ps.append(jnp.stack(p))
+    Rs, ps = jax.lax.optimization_barrier((jnp.stack(Rs), jnp.stack(ps)))
+    return (Rs[6], ps[6]), (Rs, ps)
+
+
+def _traced_sum(terms):
+    """A left-to-right sum of value * factor, a factor None (a known zero) left out."""
+    out = [v * k for v, k in terms if k is not None]
+    return sum(out[1:], out[0])
+
+
+def _fk_unrolled() -> None:
+    from dbpf_jax import costs
+    costs.link_frames = link_frames_unrolled
+
+
+VARIANTS = {"base": lambda: None, "self_chain": _self_chain, "fk_unrolled": _fk_unrolled}
