@@ -49,11 +49,6 @@ def _self_chain() -> None:
     collision.self_distance_xyz = self_distance_chain
 
 
-def apply(name: str) -> None:
-    """Install variant `name` (one of VARIANTS; "base" is the committed program)."""
-    if name not in VARIANTS:
-        raise ValueError(f"variant: allowed {sorted(VARIANTS)}; got {name!r}")
-    VARIANTS[name]()
 
 
 def _known_sum(terms):
@@ -134,3 +129,12 @@ def _fk_unrolled() -> None:
 
 
 VARIANTS = {"base": lambda: None, "self_chain": _self_chain, "fk_unrolled": _fk_unrolled}
+
+
+def apply(name: str) -> None:
+    """Install variant `name`: one of VARIANTS ("base" is the committed program), or several joined by "+"."""
+    parts = name.split("+")
+    if any(p not in VARIANTS for p in parts):
+        raise ValueError(f"variant: allowed {sorted(VARIANTS)} or several joined by '+'; got {name!r}")
+    for p in parts:
+        VARIANTS[p]()

@@ -88,11 +88,14 @@ def main(argv=None):
     ap.add_argument("--chunks", type=int, default=None, help="timed chunks of chunk_ticks ticks (default 4 / 1)")
     ap.add_argument("--chunk-ticks", type=int, default=None, help="ticks per jitted call (default 50 / 5)")
     ap.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax", help="MJX's JAX or Warp implementation")
-    ap.add_argument("--variant", default="base", choices=sorted(_variants.VARIANTS),
-                    help="the controller's form: base (as committed) or a candidate of _variants.py")
+    ap.add_argument("--variant", default="base",
+                    help="the controller's form: base (as committed) or candidates of _variants.py joined by '+'")
     ap.add_argument("--out", type=Path, help="directory for closed_loop.json")
     a = ap.parse_args(argv)
-    _variants.apply(a.variant)
+    try:
+        _variants.apply(a.variant)
+    except ValueError as e:
+        raise SystemExit(f"--{e}")
     if a.full:
         cell, lc = Cell("middle", 11, "cluttered", "constant", 0.08), loop.LoopConfig.quality("full")
         batches, chunks, chunk_ticks = a.batches or [64, 256, 1024, 4096], a.chunks or 4, a.chunk_ticks or 50

@@ -47,8 +47,9 @@ def main(argv=None) -> int:
     ap.add_argument("--hlo", action="store_true", help="also write the compiled module as controller_step_hlo.txt.gz")
     ap.add_argument("--time", type=int, default=0, metavar="REPS",
                     help="also run the compiled step REPS times on concrete inputs (median and best wall time)")
-    ap.add_argument("--variant", default="base", choices=sorted(_variants.VARIANTS),
-                    help="the controller's form to compile: base (as committed) or a candidate of _variants.py")
+    ap.add_argument("--variant", default="base",
+                    help="the controller's form to compile: base (as committed) or candidates of _variants.py, "
+                         "joined by '+'")
     ap.add_argument("--compare", type=Path, metavar="DIR",
                     help="with --time: check the commands bit for bit against DIR/controller_step_out.npz")
     a = ap.parse_args(argv)
@@ -60,7 +61,10 @@ def main(argv=None) -> int:
         raise SystemExit("--compare: allowed only with --time REPS (the commands are those of a timed run)")
     if a.compare is not None and not (a.compare / "controller_step_out.npz").is_file():
         raise SystemExit(f"--compare: allowed a folder holding controller_step_out.npz; got {a.compare}")
-    _variants.apply(a.variant)
+    try:
+        _variants.apply(a.variant)
+    except ValueError as e:
+        raise SystemExit(f"--{e}")
     B = a.batch
     ep = loop.Episodes(Cell("middle", 11, "cluttered", "constant", 0.08), "cpu", loop.LoopConfig.quality("full"))
     cfg = ep.cfg.agent

@@ -31,12 +31,16 @@ def test_self_chain_keeps_the_self_distance_floats(panda):
 
 def test_apply_installs_by_name(monkeypatch):
     monkeypatch.setattr(collision, "self_distance_xyz", collision.self_distance_xyz)  # restored after the test
+    monkeypatch.setattr(costs, "link_frames", costs.link_frames)
     _variants.apply("base")
     assert collision.self_distance_xyz is not _variants.self_distance_chain
     _variants.apply("self_chain")
     assert collision.self_distance_xyz is _variants.self_distance_chain
-    with pytest.raises(ValueError, match="variant: allowed .*'self_chain'.*got 'nope'"):
-        _variants.apply("nope")
+    assert costs.link_frames is not _variants.link_frames_unrolled
+    _variants.apply("self_chain+fk_unrolled")
+    assert costs.link_frames is _variants.link_frames_unrolled
+    with pytest.raises(ValueError, match="variant: allowed .*'self_chain'.*got 'base\\+nope'"):
+        _variants.apply("base+nope")
 
 
 def test_fk_unrolled_matches_the_scan(panda, monkeypatch):
