@@ -1,7 +1,8 @@
 """Candidate forms of the controller's kernels, to time against the committed program on a GPU in one call.
 
-A variant replaces one function of dbpf_jax by another that computes the same floats in a different shape of
-program (the GPU's fusion, not the arithmetic, is what changes), so a benchmark can compile and time it beside
+A variant replaces one function of dbpf_jax by another that computes the same values in a different shape of
+program (the GPU's fusion, not the arithmetic, is what changes; the floats are the same or, where the compiler
+contracts multiply-adds differently, within the last bit or two), so a benchmark can compile and time it beside
 the committed program without a second copy of the tree on the device:
 
     python benchmarks/controller_cost.py --variant self_chain --time 20 --out DIR
@@ -9,7 +10,7 @@ the committed program without a second copy of the tree on the device:
 
 `apply(name)` must run before the controller is traced (the callers look the functions up on their module at
 trace time). The variant that wins on the GPU moves into dbpf_jax and leaves this file; one that loses is removed
-with a line in benchmarks/README.md. tests/test_collision.py checks each variant's floats against the library's.
+with a line in benchmarks/README.md. tests/test_variants.py checks each variant's floats against the library's.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dbpf_jax import collision
+from dbpf_jax import collision, costs
 from dbpf_jax.robot import Panda
 
 
@@ -124,15 +125,28 @@ def _traced_sum(terms):
 
 
 def _fk_unrolled() -> None:
-    from dbpf_jax import costs
     costs.link_frames = link_frames_unrolled
 
 
-VARIANTS = {"base": lambda: None, "self_chain": _self_chain, "fk_unrolled": _fk_unrolled}
+def joint_axes_einsum(R: jax.Array, u: jax.Array) -> jax.Array:
+    """costs.joint_axes as it was before d2d0a6a, a batched product (a GEMM kernel of its own on the GPU,
+    gemm_fusion_dot.107): the committed form's own A/B on the GPU. The same floats on the CPU; on a GPU the
+    product may run in TF32 (XLA's default float32 matmul precision there), the columns do not."""
+    return jnp.einsum("jabn,jb->jan", R, u)
+
+
+def _axes_einsum() -> None:
+    costs.joint_axes = joint_axes_einsum
+
+
+VARIANTS = {"base": lambda: None, "self_chain": _self_chain, "fk_unrolled": _fk_unrolled,
+            "axes_einsum": _axes_einsum}
 
 
 def apply(name: str) -> None:
-    """Install variant `name`: one of VARIANTS ("base" is the committed program), or several joined by "+"."""
+    """Install variant `name`: one of VARIANTS ("base" is the committed program), or several joined by "+".
+
+    One variant a process: "base" installs nothing, so it does not undo an earlier variant."""
     parts = name.split("+")
     if any(p not in VARIANTS for p in parts):
         raise ValueError(f"variant: allowed {sorted(VARIANTS)} or several joined by '+'; got {name!r}")

@@ -39,6 +39,9 @@ def test_apply_installs_by_name(monkeypatch):
     assert costs.link_frames is not _variants.link_frames_unrolled
     _variants.apply("self_chain+fk_unrolled")
     assert costs.link_frames is _variants.link_frames_unrolled
+    monkeypatch.setattr(costs, "joint_axes", costs.joint_axes)
+    _variants.apply("axes_einsum")
+    assert costs.joint_axes is _variants.joint_axes_einsum
     with pytest.raises(ValueError, match="variant: allowed .*'self_chain'.*got 'base\\+nope'"):
         _variants.apply("base+nope")
 
