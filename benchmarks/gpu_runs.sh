@@ -25,8 +25,8 @@
 #             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz; COST_TIME=REPS: and the
 #             step's run time at the episodes' start, with its commands in controller_step_out.npz;
 #             COST_VARIANTS="base axes_einsum self_chain ...": each of benchmarks/_variants.py's forms (names
-#             joined by "+" combine) in its own process, one
-#             after the other, into $OUT/cost_NAME/, each one's commands compared bit for bit with the first's)
+#             joined by "+" combine) in its own process, one after the other, into $OUT/cost_NAME/, each one's
+#             commands compared bit for bit with the first's)
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #   cache     Warp's kernel cache (~/.cache/warp) as $OUT/warp_cache.tar.xz, and the sizes of it and of JAX's
 #             cache in $OUT/cache_sizes.txt: run it last in a call after a sweep; carried back next session in
