@@ -128,6 +128,38 @@ def _fk_unrolled() -> None:
     costs.link_frames = link_frames_unrolled
 
 
+def env_terms_chain(static, bin_cuboids, bin_z, pose_h, x, y, z, r, t, w):
+    """costs.env_terms one sphere at a time: the hinge sum and the two minimums over the 52 spheres as chains of
+    (H, K) operations, no (S, H, K) array of distances.
+
+    The committed form evaluates the bin's SDF with the spheres as an array axis: on the GPU one fusion
+    (loop_add_slice_fusion.1, controller_step_hlo_h200_gather.txt.gz) that writes the distances to the bin and the
+    three centre arrays, 6.24 GB at 500 episodes, for the reductions and the self-collision to read back. As
+    chains ending in (H, K), with `self_chain` beside it, every per-sphere value can stay inside one kernel that
+    reads only the link frames. The minimums are exact; the hinge sum adds the spheres left to right, which a GPU
+    reduction does not, so the cost is within rounding of the committed one, not bit for bit. The braking margin
+    (env_brake) needs each sphere's rate along the horizon and keeps the committed form.
+    """
+    if w.env_brake is not None:
+        return _env_terms_committed(static, bin_cuboids, bin_z, pose_h, x, y, z, r, t, w)
+    f = d_static = d_dynamic = None
+    for s in range(x.shape[0]):
+        ds = collision.scene_sdf_xyz(static, x[s], y[s], z[s]) - r[s]
+        dd = collision.bin_sdf_xyz(bin_cuboids, pose_h, bin_z, x[s], y[s], z[s]) - r[s]
+        term = w.phi_static * jax.nn.relu(w.eps_env - ds) + w.phi_dynamic * jax.nn.relu(w.eps_env - dd)
+        f = term if f is None else f + term
+        d_static = ds if d_static is None else jnp.minimum(d_static, ds)
+        d_dynamic = dd if d_dynamic is None else jnp.minimum(d_dynamic, dd)
+    return w.env * f, d_static, d_dynamic
+
+
+_env_terms_committed = costs.env_terms
+
+
+def _env_chain() -> None:
+    costs.env_terms = env_terms_chain
+
+
 def joint_axes_einsum(R: jax.Array, u: jax.Array) -> jax.Array:
     """costs.joint_axes as it was before d2d0a6a, a batched product (a GEMM kernel of its own on the GPU,
     gemm_fusion_dot.107): the committed form's own A/B on the GPU. The same floats on the CPU; on a GPU the
@@ -140,7 +172,7 @@ def _axes_einsum() -> None:
 
 
 VARIANTS = {"base": lambda: None, "self_chain": _self_chain, "fk_unrolled": _fk_unrolled,
-            "axes_einsum": _axes_einsum}
+            "axes_einsum": _axes_einsum, "env_chain": _env_chain}
 
 
 def apply(name: str) -> None:

@@ -274,6 +274,18 @@ def self_collision_cost(d_links: jax.Array, eps: jax.Array, w: jax.Array) -> jax
 TERMS = ("pose", "vel", "bounds", "env", "self")
 
 
+def env_terms(static: collision.Cuboids, bin_cuboids: collision.Cuboids, bin_z: jax.Array, pose_h: jax.Array,
+              x: jax.Array, y: jax.Array, z: jax.Array, r: jax.Array, t: jax.Array, w: CostWeights):
+    """Eq. 14 over the spheres: (f_env, d_static, d_dynamic), each (H, K), the last two the smallest distance over
+    the spheres. x, y, z: (S, H, K) sphere centres; r: (S, 1, 1) radii; pose_h: (H, 1, 3) the bin's planar pose at
+    each state; t: (H,) the states' times."""
+    d_static = collision.scene_sdf_xyz(static, x, y, z) - r
+    d_dynamic = collision.bin_sdf_xyz(bin_cuboids, pose_h, bin_z, x, y, z) - r
+    eps_dyn = None if w.env_brake is None else braking_threshold(d_dynamic, t, w.eps_env, w.env_brake)
+    f_env = env_collision_cost(d_static, d_dynamic, w.phi_static, w.phi_dynamic, w.eps_env, w.env, eps_dyn)
+    return f_env, d_static.min(0), d_dynamic.min(0)
+
+
 def stage_costs(panda: Panda, static: collision.Cuboids, bin_cuboids: collision.Cuboids, bin_z: jax.Array,
                 q: jax.Array, qd: jax.Array, qdd: jax.Array, t: jax.Array, T_world_target: jax.Array,
                 bin_pose: jax.Array, v_bin: jax.Array, alpha_v: jax.Array, w: CostWeights):
@@ -297,14 +309,11 @@ def stage_costs(panda: Panda, static: collision.Cuboids, bin_cuboids: collision.
                 + bound_cost(qddT, -panda.qdd_max, panda.qdd_max, w.bounds))
     r = panda.sphere_radius[:, None, None]  # (S, 1, 1)
     x, y, z = arm.spheres  # (S, H, K) each
-    d_static = collision.scene_sdf_xyz(static, x, y, z) - r
     pose_h = (bin_pose + jnp.concatenate([shift[:, :2], jnp.zeros_like(t)[:, None]], -1))[:, None, :]  # (H, 1, 3)
-    d_dynamic = collision.bin_sdf_xyz(bin_cuboids, pose_h, bin_z, x, y, z) - r
+    f_env, d_static, d_dynamic = env_terms(static, bin_cuboids, bin_z, pose_h, x, y, z, r, t, w)
     d_self = collision.self_distance_xyz(panda, x, y, z)  # (H, K)
-    eps_dyn = None if w.env_brake is None else braking_threshold(d_dynamic, t, w.eps_env, w.env_brake)
-    f_env = env_collision_cost(d_static, d_dynamic, w.phi_static, w.phi_dynamic, w.eps_env, w.env, eps_dyn)
     f_self = self_collision_cost(d_self, w.eps_self, w.self_col)
     terms = {"pose": f_pose, "vel": f_vel, "bounds": f_bounds, "env": f_env, "self": f_self,
-             "d_static": d_static.min(0), "d_dynamic": d_dynamic.min(0), "d_self": d_self}
+             "d_static": d_static, "d_dynamic": d_dynamic, "d_self": d_self}
     total = f_pose + f_vel + f_bounds + f_env + f_self
     return total.T, {k: v.T for k, v in terms.items()}

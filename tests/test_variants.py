@@ -42,6 +42,9 @@ def test_apply_installs_by_name(monkeypatch):
     monkeypatch.setattr(costs, "joint_axes", costs.joint_axes)
     _variants.apply("axes_einsum")
     assert costs.joint_axes is _variants.joint_axes_einsum
+    monkeypatch.setattr(costs, "env_terms", costs.env_terms)
+    _variants.apply("env_chain")
+    assert costs.env_terms is _variants.env_terms_chain
     with pytest.raises(ValueError, match="variant: allowed .*'self_chain'.*got 'base\\+nope'"):
         _variants.apply("base+nope")
 
@@ -70,3 +73,27 @@ def test_fk_unrolled_matches_the_scan(panda, monkeypatch):
     with pytest.raises(ValueError, match="panda: allowed a concrete model"):
         jax.jit(lambda T: _variants.link_frames_unrolled(panda.replace(T_parent_joint=T), q, R0, p0))(
             panda.T_parent_joint)
+
+
+def test_env_chain_matches_the_committed_env_terms(panda):
+    """Eq. 14's terms one sphere at a time against costs.env_terms on the arm's spheres beside a moving bin: the
+    minimums bit for bit, the hinge sum within rounding; with a braking margin the committed form itself."""
+    rng = np.random.default_rng(13)
+    q = rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), size=(40, 7)).astype(np.float32)
+    x, y, z = costs.arm_state(panda, jnp.asarray(q.T)[:, None, :].repeat(6, 1), jnp.zeros((7, 6, 40))).spheres
+    static = collision.make_cuboids(np.array([[0.5, 0.0, -0.02], [0.4, -0.5, 0.1]]),
+                                    np.array([[0.6, 0.8, 0.02], [0.2, 0.3, 0.1]]))
+    local = collision.bin_local("middle")
+    t = jnp.linspace(0.02, 0.6, 6)
+    pose_h = jnp.stack([0.45 + 0.08 * t, -0.1 + 0.0 * t, 0.1 + 0.0 * t], -1)[:, None, :]  # (H, 1, 3)
+    r = panda.sphere_radius[:, None, None]
+    for brake in (None, 0.1):
+        w = costs.CostWeights.default(env_brake=brake)
+        ref = [np.asarray(a) for a in costs.env_terms(static, local, 0.0, pose_h, x, y, z, r, t, w)]
+        got = [np.asarray(a) for a in _variants.env_terms_chain(static, local, 0.0, pose_h, x, y, z, r, t, w)]
+        np.testing.assert_array_equal(got[1], ref[1])
+        np.testing.assert_array_equal(got[2], ref[2])
+        np.testing.assert_allclose(got[0], ref[0], rtol=1e-6, atol=1e-3)
+        assert np.count_nonzero(ref[0]) > 10  # spheres inside the margin, so the hinge sum is tested
+        if brake is not None:
+            np.testing.assert_array_equal(got[0], ref[0])
