@@ -50,17 +50,42 @@ def _self_chain() -> None:
     collision.self_distance_xyz = self_distance_chain
 
 
-
-
-def _known_sum(terms):
-    """A left-to-right sum of (value, coefficient) terms with known coefficients: a zero's term left out, a one's
-    value as it is, a minus one's negated (the same floats as the products, up to the sign of a zero)."""
+def _lincomb(terms):
+    """A left-to-right sum of value * factor over (value, factor) terms, None if none is left: a factor None or a
+    known 0 leaves its term out, a known 1 or -1 gives the value or its negation, any other factor (known or traced)
+    multiplies (the same floats as the products, up to the sign of a zero)."""
     out = []
     for v, k in terms:
-        if k is None or k == 0.0:
+        known = isinstance(k, (float, np.floating))
+        if k is None or (known and k == 0.0):
             continue
-        out.append(v if k == 1.0 else -v if k == -1.0 else v * k)
+        out.append(v if known and k == 1.0 else -v if known and k == -1.0 else v * k)
     return sum(out[1:], out[0]) if out else None
+
+
+def _rodrigues(u: np.ndarray, c: jax.Array, s: jax.Array):
+    """R_j = c I + s [u]x + (1 - c) u u^T for a known axis u, as a 3 x 3 nested list with None for a known zero entry:
+    the original's products u_a u_b v and u_k s, a zero one left out and a one taken as v or s itself."""
+    v = 1.0 - c
+
+    def scaled(k, x):  # k x for known k
+        return None if k == 0.0 else x if k == 1.0 else k * x
+
+    def off(a, b, k, sign):  # u_a u_b v + sign u_k s (a != b)
+        first, second = scaled(u[a] * u[b], v), scaled(u[k], s)
+        if second is None:
+            return first
+        if first is None:
+            return second if sign > 0 else -second
+        return first + second if sign > 0 else first - second
+
+    def diag(a):  # c + u_a u_a v
+        uv = scaled(u[a] * u[a], v)
+        return c if uv is None else c + uv
+
+    return [[diag(0), off(0, 1, 2, -1), off(0, 2, 1, 1)],
+            [off(1, 0, 2, 1), diag(1), off(1, 2, 0, -1)],
+            [off(2, 0, 1, -1), off(2, 1, 0, 1), diag(2)]]
 
 
 def link_frames_unrolled(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
@@ -88,40 +113,16 @@ def link_frames_unrolled(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Arr
     p = [p0[a] for a in range(3)]
     Rs, ps = [], []
     for j in range(7):
-        M, t, u, c, s = T[j, :3, :3], T[j, :3, 3], u_all[j], cq[j], sq[j]
-        moved = [_known_sum([(R[a][k], t[k]) for k in range(3)]) for a in range(3)]
+        M, t = T[j, :3, :3], T[j, :3, 3]
+        moved = [_lincomb([(R[a][k], t[k]) for k in range(3)]) for a in range(3)]
         p = [p[a] if moved[a] is None else moved[a] + p[a] for a in range(3)]
-        RA = [[_known_sum([(R[a][k], M[k, b]) for k in range(3)]) for b in range(3)] for a in range(3)]
-        v = 1.0 - c
-
-        def off(a, b, k, sign):  # u_a u_b v + sign * u_k s, the (a, b) entry of Rodrigues' R_j (a != b)
-            uu = u[a] * u[b]
-            first = None if uu == 0.0 else v if uu == 1.0 else uu * v
-            second = None if u[k] == 0.0 else s if u[k] == 1.0 else u[k] * s
-            if second is None:
-                return first
-            if first is None:
-                return second if sign > 0 else -second
-            return first + second if sign > 0 else first - second
-
-        def diag(a):  # c + u_a u_a v
-            uu = u[a] * u[a]
-            return c if uu == 0.0 else c + v if uu == 1.0 else c + uu * v
-
-        Rj = [[diag(0), off(0, 1, 2, -1), off(0, 2, 1, 1)],
-              [off(1, 0, 2, 1), diag(1), off(1, 2, 0, -1)],
-              [off(2, 0, 1, -1), off(2, 1, 0, 1), diag(2)]]
-        R = [[_traced_sum([(RA[a][k], Rj[k][b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+        RA = [[_lincomb([(R[a][k], M[k, b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+        Rj = _rodrigues(u_all[j], cq[j], sq[j])
+        R = [[_lincomb([(RA[a][k], Rj[k][b]) for k in range(3)]) for b in range(3)] for a in range(3)]
         Rs.append(jnp.stack([jnp.stack(row) for row in R]))
         ps.append(jnp.stack(p))
     Rs, ps = jax.lax.optimization_barrier((jnp.stack(Rs), jnp.stack(ps)))
     return (Rs[6], ps[6]), (Rs, ps)
-
-
-def _traced_sum(terms):
-    """A left-to-right sum of value * factor, a factor None (a known zero) left out."""
-    out = [v * k for v, k in terms if k is not None]
-    return sum(out[1:], out[0])
 
 
 def _fk_unrolled() -> None:
