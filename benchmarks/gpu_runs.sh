@@ -25,8 +25,8 @@
 #             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz; COST_TIME=REPS: and the
 #             step's run time at the episodes' start, with its commands in controller_step_out.npz;
 #             COST_VARIANTS="base axes_einsum self_chain ...": each of benchmarks/_variants.py's forms (names
-#             joined by "+" combine) in its own process, one after the other, into $OUT/cost_NAME/, each one's
-#             commands compared bit for bit with the first's)
+#             joined by "+" combine) in its own process, one after the other, each one's commands compared bit
+#             for bit with the first's, all in $OUT/cost_variants.json (the tool returns 8 files a call))
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
 #   cache     Warp's kernel cache (~/.cache/warp) as $OUT/warp_cache.tar.xz, and the sizes of it and of JAX's
 #             cache in $OUT/cache_sizes.txt: run it last in a call after a sweep; carried back next session in
@@ -138,6 +138,12 @@ fi
 export PYTHONPATH=/tmp/site:$PWD DBPF_PANDA_DESCRIPTION=$PWD/.gpu/panda_description DBPF_JAX_CACHE=/tmp/jax_cache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
 
+collect_json() {  # OUT_FILE JSON...: the JSON files as one list (a call returns at most 8 files)
+  local out=$1; shift
+  python3 -c 'import json, sys; json.dump([json.load(open(f)) for f in sys.argv[2:]], open(sys.argv[1], "w"), indent=1)' \
+    "$out" "$@"
+}
+
 mjx_impl() {  # warp where warp-lang imports (the warp stage installs it), unless MJX_IMPL says otherwise
   if [ -n "${MJX_IMPL:-}" ]; then echo "$MJX_IMPL"
   elif python3 -c "import warp" 2>/dev/null; then echo warp
@@ -223,12 +229,14 @@ for stage in "$@"; do
         --out "$OUT" >> "$OUT/profile.log" 2>&1
       grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;
     loopvar)  # closed_loop.py --full at each of LOOP_VARIANTS (default "base self_chain"; benchmarks/_variants.py),
-      # one process each, one after the other, at VARIANT_BATCHES episodes (default 1024; 200 ticks), into
-      # $OUT/loop_NAME/closed_loop.json, rows to $OUT/loopvar.log as they are measured
+      # one process each, one after the other, at VARIANT_BATCHES episodes (default 1024; 200 ticks), all in
+      # $OUT/loop_variants.json, rows to $OUT/loopvar.log as they are measured
+      rm -rf /tmp/loop_variants
       for v in ${LOOP_VARIANTS:-base self_chain}; do
         python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --variant "$v" \
-          --batches ${VARIANT_BATCHES:-1024} --out "$OUT/loop_$v" >> "$OUT/loopvar.log" 2>&1
+          --batches ${VARIANT_BATCHES:-1024} --out "/tmp/loop_variants/$v" >> "$OUT/loopvar.log" 2>&1
       done
+      collect_json "$OUT/loop_variants.json" /tmp/loop_variants/*/closed_loop.json
       grep -E '^\{|Error' "$OUT/loopvar.log" | tail -12 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
@@ -236,14 +244,18 @@ for stage in "$@"; do
       if [ -z "${COST_VARIANTS:-}" ]; then
         python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT" ${COST_HLO:+--hlo} \
           ${COST_TIME:+--time $COST_TIME} 2>&1 | tail -3
-      else
-        first=""
+      else  # each variant's files in /tmp/cost_variants/NAME; back in $OUT: one JSON of all (and each HLO)
+        first="" vdir=/tmp/cost_variants
+        rm -rf "$vdir"
         for v in $COST_VARIANTS; do
-          python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$OUT/cost_$v" --variant "$v" \
+          python3 benchmarks/controller_cost.py --batch "${COST_BATCH:-500}" --out "$vdir/$v" --variant "$v" \
             ${COST_HLO:+--hlo} ${COST_TIME:+--time $COST_TIME} \
-            ${first:+${COST_TIME:+--compare "$OUT/cost_$first"}} 2>&1 | tail -3
+            ${first:+${COST_TIME:+--compare "$vdir/$first"}} 2>&1 | tail -3
           first=${first:-$v}
+          [ -f "$vdir/$v/controller_step_hlo.txt.gz" ] && cp "$vdir/$v/controller_step_hlo.txt.gz" \
+            "$OUT/controller_step_hlo_${v//+/_}.txt.gz"
         done
+        collect_json "$OUT/cost_variants.json" "$vdir"/*/controller_cost.json
       fi ;;
     stability)
       python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
