@@ -230,9 +230,21 @@ for stage in "$@"; do
       grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;
     loopvar)  # closed_loop.py --full at each of LOOP_VARIANTS (default "base self_chain"; benchmarks/_variants.py),
       # one process each, one after the other, at VARIANT_BATCHES episodes (default 1024; 200 ticks), all in
-      # $OUT/loop_variants.json, rows to $OUT/loopvar.log as they are measured
+      # $OUT/loop_variants.json, rows to $OUT/loopvar.log as they are measured. The name "fastest" stands for the
+      # variant, other than base and axes_einsum, with the least median step time in an earlier `cost` stage's
+      # COST_VARIANTS on this machine (/tmp/cost_variants), so a call can follow the cost call with no choice made between the two
       rm -rf /tmp/loop_variants
-      for v in ${LOOP_VARIANTS:-base self_chain}; do
+      vs=${LOOP_VARIANTS:-base self_chain}
+      if [[ " $vs " == *" fastest "* ]]; then
+        best=$(python3 -c 'import glob, json
+r = [json.load(open(f)) for f in glob.glob("/tmp/cost_variants/*/controller_cost.json")]
+r = [x for x in r if x["variant"] not in ("base", "axes_einsum") and "median_ms" in x]
+print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
+        [ -n "$best" ] || { echo "loopvar: fastest needs an earlier cost stage with COST_TIME on this machine" >&2; exit 2; }
+        echo "loopvar: fastest is $best" | tee "$OUT/loopvar_fastest.txt"
+        vs=$(sed "s/\bfastest\b/$best/" <<< "$vs")
+      fi
+      for v in $vs; do
         python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --variant "$v" \
           --batches ${VARIANT_BATCHES:-1024} --out "/tmp/loop_variants/$v" >> "$OUT/loopvar.log" 2>&1
       done
