@@ -266,8 +266,9 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
           first=${first:-$v}
           [ -f "$vdir/$v/controller_step_hlo.txt.gz" ] && cp "$vdir/$v/controller_step_hlo.txt.gz" \
             "$OUT/controller_step_hlo_${v//+/_}.txt.gz"
+          # after each variant, so a call cut by its time limit brings back the variants that ended
+          collect_json "$OUT/cost_variants.json" "$vdir"/*/controller_cost.json
         done
-        collect_json "$OUT/cost_variants.json" "$vdir"/*/controller_cost.json
       fi ;;
     stability)
       python3 benchmarks/mjx_stability.py --out "$OUT" --cpu-check ${STABILITY_ARGS:-} 2>&1 | grep -v -i warp
