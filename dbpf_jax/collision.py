@@ -291,16 +291,20 @@ def pair_blocks(panda: Panda) -> list[tuple[slice, slice]]:
 def self_distance_xyz(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
     """self_distance for sphere centres as coordinate arrays (S, ...) -> (...).
 
-    One row of a link-pair block at a time (sphere a of link A against all spheres of link B, static slices):
-    elementwise work over the batch with a running minimum, no gather of the P pairs (1.5-3x faster on the CPU
-    than a gather or whole-block reductions).
+    One chain of elementwise operations over the batch: a running minimum over the link-pair blocks' sphere pairs
+    one pair at a time (static indices), no gather of the P pairs and no reduction over a block of spheres. The
+    form it replaced reduced each row of a block (sphere a of link A against link B's spheres) with a `min`; on the
+    GPU those reductions were six fusions that each read the wrist spheres' centres again (1.56 GB a coordinate at
+    500 episodes), and as one chain the controller step at 500 episodes took 36.8 -> 28.8 ms on an H100, the
+    commands bit for bit (benchmarks/README.md, 2026-12-23 20:25). The minimum is exact, so the floats are the
+    row form's (up to the sign of a zero distance). On the CPU both run alike (XLA's CPU fusion splits the chain).
     """
     r = np.asarray(panda.sphere_radius)
     out = None
     for sa, sb in pair_blocks(panda):
         for a in range(sa.start, sa.stop):
-            dx, dy, dz = x[a][None] - x[sb], y[a][None] - y[sb], z[a][None] - z[sb]  # (m_b, ...)
-            rr = (r[a] + r[sb]).reshape((-1,) + (1,) * (x.ndim - 1))
-            d = jnp.min(jnp.sqrt(dx * dx + dy * dy + dz * dz) - rr, axis=0)
-            out = d if out is None else jnp.minimum(out, d)
+            for b in range(sb.start, sb.stop):
+                dx, dy, dz = x[a] - x[b], y[a] - y[b], z[a] - z[b]
+                d = jnp.sqrt(dx * dx + dy * dy + dz * dz) - (r[a] + r[b])
+                out = d if out is None else jnp.minimum(out, d)
     return out

@@ -130,37 +130,86 @@ def joint_axes(R: jax.Array, u: jax.Array) -> jax.Array:
     return sum(terms[1:], terms[0])
 
 
+def _lincomb(terms):
+    """A left-to-right sum of value * factor over (value, factor) terms, None if none is left: a factor None or a
+    known 0 (a NumPy scalar while tracing) leaves its term out, a known 1 or -1 gives the value or its negation,
+    any other factor (known or traced) multiplies: the same floats as the products, up to the sign of a zero."""
+    out = []
+    for v, k in terms:
+        known = isinstance(k, (float, np.floating))
+        if k is None or (known and k == 0.0):
+            continue
+        out.append(v if known and k == 1.0 else -v if known and k == -1.0 else v * k)
+    return sum(out[1:], out[0]) if out else None
+
+
+def _rodrigues(u, c: jax.Array, s: jax.Array):
+    """R_j = c I + s [u]x + (1 - c) u u^T for axis u (known NumPy entries or traced) as a 3 x 3 nested list, None
+    for an entry known to be zero: the products u_a u_b (1 - c) and u_k s, a known zero left out and a known one
+    taken as (1 - c) or s itself."""
+    v = 1.0 - c
+
+    def scaled(k, x):  # k x
+        known = isinstance(k, (float, np.floating))
+        return None if known and k == 0.0 else x if known and k == 1.0 else k * x
+
+    def off(a, b, k, sign):  # u_a u_b v + sign u_k s (a != b)
+        first, second = scaled(u[a] * u[b], v), scaled(u[k], s)
+        if second is None:
+            return first
+        if first is None:
+            return second if sign > 0 else -second
+        return first + second if sign > 0 else first - second
+
+    def diag(a):  # c + u_a u_a v
+        uv = scaled(u[a] * u[a], v)
+        return c if uv is None else c + uv
+
+    return [[diag(0), off(0, 1, 2, -1), off(0, 2, 1, 1)],
+            [off(1, 0, 2, 1), diag(1), off(1, 2, 0, -1)],
+            [off(2, 0, 1, -1), off(2, 1, 0, 1), diag(2)]]
+
+
 def link_frames(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
     """The 7 joints' link frames from the base frame R0 (3, 3, N), p0 (3, N) at joint positions qf (7, N) ->
     ((R7, p7), (Rs (7, 3, 3, N), ps (7, 3, N))): the last frame, and all seven stacked.
 
-    A `lax.scan` over the joints whose carry is the link frame as arrays: each joint is a handful of elementwise
-    operations over all N states, and every link frame is materialised once (an unrolled chain let XLA fuse the
-    whole chain into every consumer, 10-30x slower on the CPU).
+    The chain unrolled, each joint's fixed transform and axis folded in while tracing where the model is known
+    (a model passed traced, e.g. as a jit argument, multiplies every term instead): the Panda's joint rotations
+    are signed permutations (but for 6e-17 terms from cos(pi/2), kept) and its axes all z, so most terms drop and
+    the whole chain is one fusion. One optimization barrier on the stacked frames makes their consumers (sphere
+    centres, tool frame, joint axes) read them rather than fuse the chain into each (10-30x slower on the CPU).
+    The `lax.scan` it replaced ran on the GPU as a while loop that copied its carry and sliced each joint's
+    transform out of a stacked constant, none of its zeros known to XLA: 5.2 ms + 1.2 ms of transposes of the
+    H100's 54 ms step (2026-12-23 12:12). Unrolled, the controller step at 500 episodes took 36.8 -> 31.2 ms on an
+    H100 (benchmarks/README.md, 2026-12-23 20:25), the commands bit for bit; on the CPU the frames may differ from
+    the scan's in the last bit or two, where the compiler contracts a multiply-add (FMA) in another place.
     """
     dtype = qf.dtype
-
-    def joint(carry, x):
-        R, p = carry
-        Tj, u, c, s = x  # (4, 4), (3,), (N,), (N,)
-        p = _apply(R, Tj[:3, 3]) + p
-        RA = _rotate(R, Tj[:3, :3])
-        # Rodrigues: R_j = c I + s [u]x + (1 - c) u u^T, applied as RA @ R_j column by column
-        v = 1.0 - c
-        Rj = [[c + u[0] * u[0] * v, u[0] * u[1] * v - u[2] * s, u[0] * u[2] * v + u[1] * s],
-              [u[1] * u[0] * v + u[2] * s, c + u[1] * u[1] * v, u[1] * u[2] * v - u[0] * s],
-              [u[2] * u[0] * v - u[1] * s, u[2] * u[1] * v + u[0] * s, c + u[2] * u[2] * v]]
-        R = jnp.stack([sum(RA[:, k, :] * Rj[k][b] for k in range(3)) for b in range(3)], axis=1)
-        return (R, p), (R, p)
-
-    xs = (panda.T_parent_joint[:7].astype(dtype), panda.axis.astype(dtype), jnp.cos(qf), jnp.sin(qf))
-    return jax.lax.scan(joint, (R0, p0), xs)
+    T_np, u_np = collision.concrete(panda.T_parent_joint), collision.concrete(panda.axis)
+    T = T_np.astype(dtype) if T_np is not None else panda.T_parent_joint.astype(dtype)
+    u_all = u_np.astype(dtype) if u_np is not None else panda.axis.astype(dtype)
+    cq, sq = jnp.cos(qf), jnp.sin(qf)
+    R = [[R0[a, b] for b in range(3)] for a in range(3)]
+    p = [p0[a] for a in range(3)]
+    Rs, ps = [], []
+    for j in range(7):
+        M, t = T[j, :3, :3], T[j, :3, 3]
+        moved = [_lincomb([(R[a][k], t[k]) for k in range(3)]) for a in range(3)]
+        p = [p[a] if moved[a] is None else moved[a] + p[a] for a in range(3)]
+        RA = [[_lincomb([(R[a][k], M[k, b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+        Rj = _rodrigues(u_all[j], cq[j], sq[j])
+        R = [[_lincomb([(RA[a][k], Rj[k][b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+        Rs.append(jnp.stack([jnp.stack(row) for row in R]))
+        ps.append(jnp.stack(p))
+    Rs, ps = jax.lax.optimization_barrier((jnp.stack(Rs), jnp.stack(ps)))
+    return (Rs[6], ps[6]), (Rs, ps)
 
 
 def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
     """Forward kinematics, tool velocity J_lin(q) qd and sphere centres, batch axes last.
 
-    The joint chain is link_frames' scan.
+    The joint chain is link_frames' unrolled chain.
 
     Args:
         panda: the model.

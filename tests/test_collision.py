@@ -131,6 +131,26 @@ def test_coordinate_array_kinematics_match_robot(panda):
 
 
 
+def test_link_frames_of_a_traced_model_match_the_folded_chain(panda):
+    """costs.link_frames folds the model's known joint transforms and axes while tracing; with them traced (jit
+    arguments) every term multiplies: the same frames to rounding. The folded chain matches robot.py's kinematics in
+    test_coordinate_array_kinematics_match_robot; here also R^T R = I in float64 and the last frame is Rs[6]."""
+    rng = np.random.default_rng(12)
+    q = rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), size=(200, 7)).T.astype(np.float32)
+    q[:, :3] = 0.0  # exact zeros of the joint angles too
+    R0 = jnp.broadcast_to(jnp.asarray(panda.T_world_base[:3, :3], jnp.float32)[:, :, None], (3, 3, 200))
+    p0 = jnp.broadcast_to(jnp.asarray(panda.T_world_base[:3, 3], jnp.float32)[:, None], (3, 200))
+    known = jax.jit(lambda q: costs.link_frames(panda, q, R0, p0))(q)
+    traced = jax.jit(lambda T, u, q: costs.link_frames(panda.replace(T_parent_joint=T, axis=u), q, R0, p0))(
+        panda.T_parent_joint, panda.axis, q)
+    for a, b in zip(jax.tree_util.tree_leaves(traced), jax.tree_util.tree_leaves(known)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
+    (R7, _), (Rs, _) = known
+    np.testing.assert_array_equal(np.asarray(Rs[6]), np.asarray(R7))
+    RtR = np.einsum("jban,jbcn->jacn", np.asarray(Rs, np.float64), np.asarray(Rs, np.float64))
+    np.testing.assert_allclose(RtR, np.broadcast_to(np.eye(3)[None, :, :, None], RtR.shape), atol=2e-6)
+
+
 def test_joint_axes_are_the_frames_columns(panda):
     """costs.joint_axes against the product it replaced: the Panda's axes (all z, known while tracing) give the
     frames' third columns bit for bit, with no arithmetic; general and traced axes match float64 NumPy."""
