@@ -9,7 +9,7 @@ chunks after one warm-up chunk; the clock stops on jax.block_until_ready.
 
     python benchmarks/closed_loop.py --out results/           # CPU sizes: batch 1, 2; fast controller, 1 object
     python benchmarks/closed_loop.py --out results/ --full    # GPU sizes: batch 64 .. 4096; full controller, 11 objects
-    python benchmarks/closed_loop.py --out results/ --full --variant self_chain    # a candidate form (_variants.py)
+    python benchmarks/closed_loop.py --out results/ --full --variant NAME    # a candidate form (_variants.py)
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ fusion; a GPU's fusion moves fewer bytes), so they bound the intensity rather th
     python benchmarks/controller_cost.py --batch 8 --out benchmarks/results/cpu
     python benchmarks/controller_cost.py --batch 500 --out DIR --hlo    # and the compiled program as text
     python benchmarks/controller_cost.py --batch 500 --out DIR --time 20    # and the step's run time
-    python benchmarks/controller_cost.py --batch 500 --out DIR --time 20 --variant self_chain    # a candidate form
+    python benchmarks/controller_cost.py --batch 500 --out DIR --time 20 --variant NAME    # a candidate form
 
 `--hlo` also writes the compiled module's text (controller_step_hlo.txt.gz: every fusion with its operands'
 shapes, layouts and source lines), to read which producers XLA fused into a costly kernel. `--time REPS` runs the

@@ -24,7 +24,7 @@
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
 #             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz; COST_TIME=REPS: and the
 #             step's run time at the episodes' start, with its commands in controller_step_out.npz;
-#             COST_VARIANTS="base axes_einsum self_chain ...": each of benchmarks/_variants.py's forms (names
+#             COST_VARIANTS="base NAME ...": each of benchmarks/_variants.py's forms (names
 #             joined by "+" combine) in its own process, one after the other, each one's commands compared bit
 #             for bit with the first's, all in $OUT/cost_variants.json (the tool returns 8 files a call))
 #   physics   env_throughput.py: MJX physics alone, impl="jax" and (once installed) impl="warp", 1,024 / 4,096
@@ -228,17 +228,17 @@ for stage in "$@"; do
       python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} --chunks 2 \
         --out "$OUT" >> "$OUT/profile.log" 2>&1
       grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;
-    loopvar)  # closed_loop.py --full at each of LOOP_VARIANTS (default "base self_chain"; benchmarks/_variants.py),
+    loopvar)  # closed_loop.py --full at each of LOOP_VARIANTS (default "base"; benchmarks/_variants.py),
       # one process each, one after the other, at VARIANT_BATCHES episodes (default 1024; 200 ticks), all in
       # $OUT/loop_variants.json, rows to $OUT/loopvar.log as they are measured. The name "fastest" stands for the
-      # variant, other than base and axes_einsum, with the least median step time in an earlier `cost` stage's
+      # variant, other than base, with the least median step time in an earlier `cost` stage's
       # COST_VARIANTS on this machine (/tmp/cost_variants), so a call can follow the cost call with no choice made between the two
       rm -rf /tmp/loop_variants
-      vs=${LOOP_VARIANTS:-base self_chain}
+      vs=${LOOP_VARIANTS:-base}
       if [[ " $vs " == *" fastest "* ]]; then
         best=$(python3 -c 'import glob, json
 r = [json.load(open(f)) for f in glob.glob("/tmp/cost_variants/*/controller_cost.json")]
-r = [x for x in r if x["variant"] not in ("base", "axes_einsum") and "median_ms" in x]
+r = [x for x in r if x["variant"] != "base" and "median_ms" in x]
 print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
         [ -n "$best" ] || { echo "loopvar: fastest needs an earlier cost stage with COST_TIME on this machine" >&2; exit 2; }
         echo "loopvar: fastest is $best" | tee "$OUT/loopvar_fastest.txt"
