@@ -83,6 +83,8 @@
 # I's cell, 100 pairs then 200 (the machine's first Warp processes, setup 47-53 s) 388 s; 100 pairs each of two
 # cells 182 s; 300 pairs over three runs of 100 242 s; two closed_loop.py runs at 1,024 episodes 168 s, at 4,096
 # (--chunks 2) 308 s.
+# On a fresh H100, 2026-12-23 22:05: the install and six `cost` variants (COST_HLO=1 COST_TIME=20, compiles 14-32 s)
+# 226 s of wall; one more variant on the warm machine 27 s.
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
