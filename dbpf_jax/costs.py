@@ -145,25 +145,14 @@ def _lincomb(terms):
 
 def _rodrigues(u, c: jax.Array, s: jax.Array):
     """R_j = c I + s [u]x + (1 - c) u u^T for axis u (known NumPy entries or traced) as a 3 x 3 nested list, None
-    for an entry known to be zero: the products u_a u_b (1 - c) and u_k s, a known zero left out and a known one
-    taken as (1 - c) or s itself."""
+    for an entry known to be zero: each entry a `_lincomb` of c, (1 - c) and s with factors from u."""
     v = 1.0 - c
 
-    def scaled(k, x):  # k x
-        known = isinstance(k, (float, np.floating))
-        return None if known and k == 0.0 else x if known and k == 1.0 else k * x
+    def diag(a):  # c + u_a u_a v
+        return _lincomb([(c, 1.0), (v, u[a] * u[a])])
 
     def off(a, b, k, sign):  # u_a u_b v + sign u_k s (a != b)
-        first, second = scaled(u[a] * u[b], v), scaled(u[k], s)
-        if second is None:
-            return first
-        if first is None:
-            return second if sign > 0 else -second
-        return first + second if sign > 0 else first - second
-
-    def diag(a):  # c + u_a u_a v
-        uv = scaled(u[a] * u[a], v)
-        return c if uv is None else c + uv
+        return _lincomb([(v, u[a] * u[b]), (s, sign * u[k])])
 
     return [[diag(0), off(0, 1, 2, -1), off(0, 2, 1, 1)],
             [off(1, 0, 2, 1), diag(1), off(1, 2, 0, -1)],
