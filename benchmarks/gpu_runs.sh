@@ -233,8 +233,8 @@ for stage in "$@"; do
     loopvar)  # closed_loop.py --full at each of LOOP_VARIANTS (default "base"; benchmarks/_variants.py),
       # one process each, one after the other, at VARIANT_BATCHES episodes (default 1024; 200 ticks), all in
       # $OUT/loop_variants.json, rows to $OUT/loopvar.log as they are measured. The name "fastest" stands for the
-      # variant, other than base, with the least median step time in an earlier `cost` stage's
-      # COST_VARIANTS on this machine (/tmp/cost_variants), so a call can follow the cost call with no choice made between the two
+      # variant, other than base, with the least median step time in an earlier `cost` stage's COST_VARIANTS on
+      # this machine (/tmp/cost_variants), so a call can follow the cost call with no choice made between the two
       rm -rf /tmp/loop_variants
       vs=${LOOP_VARIANTS:-base}
       if [[ " $vs " == *" fastest "* ]]; then
