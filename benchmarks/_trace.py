@@ -98,17 +98,23 @@ def _union_us(intervals) -> float:
 
 
 def _self_times(events) -> dict[int, float]:
-    """Self time of each event (index -> us): its duration less that of the events nested in it on its thread."""
+    """Self time of each event (index -> us): its duration less that of the events nested in it on its thread.
+
+    Nested means inside: an event that starts within another but ends after it is not nested in it, and closes it.
+    A GPU stream's kernels run one after another, yet their trace intervals can overlap by a little (the tracer's
+    timestamps); counted as nested, a kernel's whole duration came off the one before it, whose self time went
+    below zero (the H200's controller trace of 2026-12-23: 21.5 ms busy a call, its ops' self times summing to
+    8.8 ms)."""
     by_thread = defaultdict(list)
     for i, e in enumerate(events):
         by_thread[(e["pid"], e["tid"])].append(i)
     self_us = {i: float(e["dur"]) for i, e in enumerate(events)}
     for idx in by_thread.values():
         idx.sort(key=lambda i: (events[i]["ts"], -events[i]["dur"]))
-        stack = []  # open events: (end, index)
+        stack = []  # open events: (end, index), each inside the one below it
         for i in idx:
             ts, end = events[i]["ts"], events[i]["ts"] + events[i]["dur"]
-            while stack and stack[-1][0] <= ts:
+            while stack and (stack[-1][0] <= ts or stack[-1][0] < end):
                 stack.pop()
             if stack:  # nested in the innermost open event
                 self_us[stack[-1][1]] -= events[i]["dur"]

@@ -27,6 +27,18 @@ def test_union_and_self_times_by_hand():
     assert [r["op"] for r in s["top"]][:2] in (["A", "D"], ["D", "A"]) and s["top"][0]["ms"] == pytest.approx(2e-3)
 
 
+def test_overlapping_kernels_are_not_nested():
+    # one stream: K1 [0, 10) and K2 [9, 19) overlap by the tracer's 1 us, K3 [19, 22) follows; a while op W [30, 50)
+    # holds L1 [31, 40) and L2 [39, 48), which overlap each other; self times never below zero, and they sum to the
+    # busy time but for K1 and K2's overlap (inside W the overlap of L1 and L2 comes off W)
+    evs = [_ev(1, 0, 10, "K1"), _ev(1, 9, 10, "K2"), _ev(1, 19, 3, "K3"),
+           _ev(1, 30, 20, "W"), _ev(1, 31, 9, "L1"), _ev(1, 39, 9, "L2")]
+    assert _trace._self_times(evs) == {0: 10.0, 1: 10.0, 2: 3.0, 3: 2.0, 4: 9.0, 5: 9.0}
+    s = _trace.summarise(evs, "m", {}, calls=1, wall_ms=0.05)
+    assert min(r["ms"] for r in s["top"]) > 0
+    assert sum(r["ms"] for r in s["by_source"]) == pytest.approx(s["busy_ms"] + 1e-3)
+
+
 def test_no_op_events_is_not_attributed():
     s = _trace.summarise([_ev(1, 0, 5)], "m", {}, calls=1, wall_ms=1.0)
     assert s == dict(attributed=False, calls=1, wall_ms=1.0, ops=0)
