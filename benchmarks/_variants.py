@@ -15,7 +15,8 @@ with a line in benchmarks/README.md; a test beside each checks its floats agains
 No candidate is pending: the 2026-12-23 20:25 H100 call moved self_chain (collision.self_distance_xyz) and
 fk_unrolled (costs.link_frames) into dbpf_jax and removed env_chain and axes_einsum (benchmarks/README.md, "The self
 distance as one chain and the joint chain unrolled"). `rows_scan` is the program before that move, so that the
-closed loop's A/B of it (`LOOP_VARIANTS="base rows_scan" gpu_runs.sh warp loopvar`) runs from this tree.
+closed loop's A/B of it (`LOOP_VARIANTS="base rows_scan" gpu_runs.sh warp loopvar`) runs from this tree; `rows`
+and `scan` are its two halves.
 """
 from __future__ import annotations
 
@@ -63,12 +64,16 @@ def link_frames_scan(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
     return jax.lax.scan(joint, (R0, p0), xs)
 
 
-def _rows_scan() -> None:
+def _rows() -> None:
     collision.self_distance_xyz = self_distance_rows
+
+
+def _scan() -> None:
     costs.link_frames = link_frames_scan
 
 
-VARIANTS = {"base": lambda: None, "rows_scan": _rows_scan}
+# rows and scan apart, so that each half of the move is timed alone where the whole of it is not a win (one episode)
+VARIANTS = {"base": lambda: None, "rows": _rows, "scan": _scan, "rows_scan": lambda: (_rows(), _scan())}
 
 
 def apply(name: str) -> None:

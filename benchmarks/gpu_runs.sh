@@ -199,10 +199,13 @@ for stage in "$@"; do
       grep -E '^\{|^wrote|Error' "$OUT/bench.log" | tail -20 ;;
     mppi)  # no MJX, no Warp: a call with .whl .gpu .gl only. DBPF's controller settings (mppi_dbpf.json), then
       # the earlier rows' (mppi.json); MPPI_SAMPLES="500 1000": latency at those K only, no batch runs (how the
-      # 2026-12-20 H200 rows were made); MPPI_CONFIGS="dbpf": that config alone
+      # 2026-12-20 H200 rows were made); MPPI_CONFIGS="dbpf": that config alone; MPPI_VARIANTS="base rows_scan":
+      # each of benchmarks/_variants.py's forms in its own process, one after the other (mppi_dbpf_NAME.json)
       for config in ${MPPI_CONFIGS:-dbpf storm}; do
-        python3 benchmarks/mppi.py --full --config $config ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --out "$OUT" 2>&1 \
-          | tail -12
+        for v in ${MPPI_VARIANTS:-base}; do
+          python3 benchmarks/mppi.py --full --config $config ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --variant "$v" \
+            --out "$OUT" 2>&1 | tail -12
+        done
       done ;;
     ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call). AB_VARIANTS="v1;v2;..."
       # runs each variant in its own process at once (AB_ARGS then holds only the rest, e.g. "--config table1"),

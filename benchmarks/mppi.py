@@ -14,7 +14,9 @@ times the task model's pose weight, 1 here; agent.py traces the term in every ph
 --config storm times a bare ControllerConfig (STORM's sigma and beta, isotropic joint noise, no lateral term),
 the configuration of the rows before 2026-12-18; --task-noise LIN adds ControllerConfig.task_noise = LIN to it
 (the sampling noise mapped by the tool Jacobian's pseudo-inverse; its extra work is one 6 x 7 Jacobian and a
-6 x 6 inverse a tick).
+6 x 6 inverse a tick). --variant NAME times one of benchmarks/_variants.py's forms of the controller in place of the
+committed one (its file then mppi_dbpf_NAME.json), so a single episode's latency, the real-robot loop's, is
+compared between program forms that were chosen on a batched step.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import argparse
 import json
 import os
 import time
+import sys
 from pathlib import Path
 
 import jax
@@ -32,6 +35,9 @@ import numpy as np
 from dbpf_jax import controller as C, mppi, robot
 from dbpf_jax.agent import DBPFConfig
 from dbpf_jax.costs import CostWeights
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _variants  # noqa: E402
 
 TABLE = (np.array([[0.55, 0.0, -0.05]]), np.array([[0.3, 0.4, 0.05]]))
 
@@ -126,7 +132,13 @@ def main():
                     help="dbpf: DBPFConfig's controller and Approach weights; storm: a bare ControllerConfig")
     ap.add_argument("--task-noise", type=float, default=None, metavar="LIN",
                     help="with --config storm: ControllerConfig.task_noise (default None, isotropic joint noise)")
+    ap.add_argument("--variant", default="base",
+                    help="the controller's form: base (as committed) or candidates of _variants.py joined by '+'")
     args = ap.parse_args()
+    try:
+        _variants.apply(args.variant)
+    except ValueError as e:
+        ap.error(f"--{e}")
     if args.task_noise is not None and args.config != "storm":
         ap.error("--task-noise: only with --config storm (--config dbpf takes DBPFConfig.controller.task_noise)")
     global CONFIG, TASK_NOISE
@@ -136,7 +148,7 @@ def main():
     timed = controller_config(500)  # the settings every step below runs, at K = 500
     res = {"device": device, "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
            "load_avg_start": os.getloadavg()[0], "xla_flags": os.environ.get("XLA_FLAGS", ""), "config": args.config,
-           "controller": repr(timed),
+           "variant": args.variant, "controller": repr(timed),
            "lateral": weights().pose_lateral is not None, "task_noise": timed.task_noise, "latency": [],
            "throughput": []}
     lat_ks = tuple(args.samples) if args.samples else ((500, 256, 128, 64) if not args.full else (500, 1000))
@@ -157,8 +169,9 @@ def main():
           f"on {os.cpu_count()} cores (other processes share the CPU: wall-clock times include their load)")
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        name = ("mppi_dbpf.json" if args.config == "dbpf" else "mppi.json" if args.task_noise is None
-                else f"mppi_task_noise_{args.task_noise:g}.json")
+        name = ("mppi_dbpf" if args.config == "dbpf" else "mppi" if args.task_noise is None
+                else f"mppi_task_noise_{args.task_noise:g}")
+        name += ("" if args.variant == "base" else f"_{args.variant}") + ".json"
         (args.out / name).write_text(json.dumps(res, indent=2))
 
 

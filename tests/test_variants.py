@@ -43,6 +43,12 @@ def test_apply_installs_by_name(monkeypatch):
     _variants.apply("rows_scan")
     assert collision.self_distance_xyz is _variants.self_distance_rows
     assert costs.link_frames is _variants.link_frames_scan
-    with pytest.raises(ValueError, match="variant: allowed \\['base', 'rows_scan'\\] or several joined by '\\+'; "
+    monkeypatch.setattr(collision, "self_distance_xyz", before[0])
+    monkeypatch.setattr(costs, "link_frames", before[1])
+    _variants.apply("scan")
+    assert (collision.self_distance_xyz, costs.link_frames) == (before[0], _variants.link_frames_scan)
+    _variants.apply("rows")
+    assert collision.self_distance_xyz is _variants.self_distance_rows
+    with pytest.raises(ValueError, match="variant: allowed \\['base', 'rows', 'rows_scan', 'scan'\\] or several joined by '\\+'; "
                                          "got 'base\\+nope'"):
         _variants.apply("base+nope")
