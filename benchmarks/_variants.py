@@ -12,68 +12,31 @@ the committed program without a second copy of the tree on the device:
 trace time). The variant that wins on the GPU moves into dbpf_jax and leaves this file; one that loses is removed
 with a line in benchmarks/README.md; a test beside each checks its floats against the library's.
 
-No candidate is pending: the 2026-12-23 20:25 H100 call moved self_chain (collision.self_distance_xyz) and
-fk_unrolled (costs.link_frames) into dbpf_jax and removed env_chain and axes_einsum (benchmarks/README.md, "The self
-distance as one chain and the joint chain unrolled"). `rows_scan` is the program before that move, so that the
-closed loop's A/B of it (`LOOP_VARIANTS="base rows_scan" gpu_runs.sh warp loopvar`) runs from this tree; `rows`
-and `scan` are its two halves.
+No candidate is pending. Since 2026-12-23 23:15 the library picks its form by platform (collision.self_distance_xyz:
+the rows on the CPU, the chain elsewhere; costs.link_frames: the scan on the CPU, the unrolled chain elsewhere), and
+the variants force one form on every platform: `rows_scan` is the program before the 2026-12-23 20:25 move (the GPU
+A/B of the closed loop, `LOOP_VARIANTS="base rows_scan" gpu_runs.sh warp loopvar`, and of one episode's MPPI step,
+`MPPI_VARIANTS="base rows_scan" gpu_runs.sh mppi`), `rows` and `scan` its halves; `chain+unrolled` is the GPU's
+program on the CPU.
 """
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
 from dbpf_jax import collision, costs
-from dbpf_jax.robot import Panda
 
 
-def self_distance_rows(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
-    """collision.self_distance_xyz as it was before the chain: each row of a link-pair block (sphere a of link A
-    against link B's spheres) reduced with a `min`, then a running minimum over the rows. The same floats."""
-    r = np.asarray(panda.sphere_radius)
-    out = None
-    for sa, sb in collision.pair_blocks(panda):
-        for a in range(sa.start, sa.stop):
-            dx, dy, dz = x[a][None] - x[sb], y[a][None] - y[sb], z[a][None] - z[sb]  # (m_b, ...)
-            rr = (r[a] + r[sb]).reshape((-1,) + (1,) * (x.ndim - 1))
-            d = jnp.min(jnp.sqrt(dx * dx + dy * dy + dz * dz) - rr, axis=0)
-            out = d if out is None else jnp.minimum(out, d)
-    return out
+def _set(**forms) -> None:
+    for name, f in forms.items():
+        setattr(collision if name == "self_distance_xyz" else costs, name, f)
 
 
-def link_frames_scan(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
-    """costs.link_frames as it was before the unrolled chain: a `lax.scan` over the joints, the link frame as its
-    carry, each joint's transform and axis sliced from the stacked model (within the last bit or two of the
-    unrolled chain's frames on the CPU, where FMA contraction differs; bit for bit in the GPU's commands)."""
-    dtype = qf.dtype
-
-    def joint(carry, xs):
-        R, p = carry
-        Tj, u, c, s = xs  # (4, 4), (3,), (N,), (N,)
-        p = costs._apply(R, Tj[:3, 3]) + p
-        RA = costs._rotate(R, Tj[:3, :3])
-        v = 1.0 - c
-        Rj = [[c + u[0] * u[0] * v, u[0] * u[1] * v - u[2] * s, u[0] * u[2] * v + u[1] * s],
-              [u[1] * u[0] * v + u[2] * s, c + u[1] * u[1] * v, u[1] * u[2] * v - u[0] * s],
-              [u[2] * u[0] * v - u[1] * s, u[2] * u[1] * v + u[0] * s, c + u[2] * u[2] * v]]
-        R = jnp.stack([sum(RA[:, k, :] * Rj[k][b] for k in range(3)) for b in range(3)], axis=1)
-        return (R, p), (R, p)
-
-    xs = (panda.T_parent_joint[:7].astype(dtype), panda.axis.astype(dtype), jnp.cos(qf), jnp.sin(qf))
-    return jax.lax.scan(joint, (R0, p0), xs)
-
-
-def _rows() -> None:
-    collision.self_distance_xyz = self_distance_rows
-
-
-def _scan() -> None:
-    costs.link_frames = link_frames_scan
-
-
-# rows and scan apart, so that each half of the move is timed alone where the whole of it is not a win (one episode)
-VARIANTS = {"base": lambda: None, "rows": _rows, "scan": _scan, "rows_scan": lambda: (_rows(), _scan())}
+VARIANTS = {
+    "base": lambda: None,
+    "rows": lambda: _set(self_distance_xyz=collision.self_distance_rows),
+    "scan": lambda: _set(link_frames=costs.link_frames_scan),
+    "rows_scan": lambda: _set(self_distance_xyz=collision.self_distance_rows, link_frames=costs.link_frames_scan),
+    "chain": lambda: _set(self_distance_xyz=collision.self_distance_chain),
+    "unrolled": lambda: _set(link_frames=costs.link_frames_unrolled),
+}
 
 
 def apply(name: str) -> None:

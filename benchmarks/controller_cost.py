@@ -80,14 +80,16 @@ def main(argv=None) -> int:
                         depth=spec((B, H, W)), marker=spec((B, 3)), has_marker=spec((B,), bool))
     abl = jax.tree_util.tree_map(lambda x: spec((B,) + jnp.shape(x), jnp.asarray(x).dtype), abl1)
     t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None))).lower(astate, obs, abl, spec((), bool)).compile()
+    lowered = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None))).lower(astate, obs, abl, spec((), bool))
+    t_lower = time.perf_counter() - t0
+    compiled = lowered.compile()
     t_compile = time.perf_counter() - t0
     ca = compiled.cost_analysis()
     ca = ca[0] if isinstance(ca, list) else ca
     flops, nbytes = float(ca["flops"]), float(ca["bytes accessed"])
     c = cfg.controller.mppi
     res = dict(benchmark="controller_cost", variant=a.variant, device=jax.devices()[0].device_kind, batch=B,
-               compile_s=t_compile,
+               compile_s=t_compile, lower_s=t_lower,  # compile_s: tracing, lowering and XLA's compile together
                mppi_samples=c.num_samples, mppi_horizon=c.horizon, camera=[W, H],
                flops_per_episode=flops / B, bytes_per_episode=nbytes / B, flops_per_byte=flops / nbytes)
     a.out.mkdir(parents=True, exist_ok=True)

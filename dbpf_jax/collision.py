@@ -289,16 +289,25 @@ def pair_blocks(panda: Panda) -> list[tuple[slice, slice]]:
 
 
 def self_distance_xyz(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
-    """self_distance for sphere centres as coordinate arrays (S, ...) -> (...).
+    """self_distance for sphere centres as coordinate arrays (S, ...) -> (...), in the form that is fastest on the
+    platform it is lowered for (`lax.platform_dependent`: only that platform's form reaches XLA): the CPU's is
+    self_distance_rows, every other's (the GPU's) self_distance_chain. Both give the same floats (the minimum is
+    exact; up to the sign of a zero distance).
 
-    One chain of elementwise operations over the batch: a running minimum over the link-pair blocks' sphere pairs
-    one pair at a time (static indices), no gather of the P pairs and no reduction over a block of spheres. The
-    form it replaced reduced each row of a block (sphere a of link A against link B's spheres) with a `min`; on the
-    GPU those reductions were six fusions that each read the wrist spheres' centres again (1.56 GB a coordinate at
-    500 episodes), and as one chain the controller step at 500 episodes took 36.8 -> 28.8 ms on an H100, the
-    commands bit for bit (benchmarks/README.md, 2026-12-23 20:25). The minimum is exact, so the floats are the
-    row form's (up to the sign of a zero distance). On the CPU both run alike (XLA's CPU fusion splits the chain).
+    On the GPU the chain took the controller step at 500 episodes 36.8 -> 28.8 ms (H100) and the closed loop at
+    1,024 episodes, with the unrolled joint chain, 12,657 -> 17,511 episode-ticks/s (H200); on the CPU, whose
+    fusion splits the chain into hundreds of loops, the rows compile the controller step 2-3x faster and run one
+    episode's step as fast or faster (benchmarks/README.md, 2026-12-23 20:25 and 23:15).
     """
+    return jax.lax.platform_dependent(x, y, z, cpu=lambda x, y, z: self_distance_rows(panda, x, y, z),
+                                      default=lambda x, y, z: self_distance_chain(panda, x, y, z))
+
+
+def self_distance_chain(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
+    """self_distance_xyz as one chain of elementwise operations over the batch: a running minimum over the
+    link-pair blocks' sphere pairs one pair at a time (static indices), no gather of the P pairs and no reduction
+    over a block of spheres. On the GPU the rows' reductions (self_distance_rows) were six fusions that each read
+    the wrist spheres' centres again (1.56 GB a coordinate at 500 episodes); the chain is one or two."""
     r = np.asarray(panda.sphere_radius)
     out = None
     for sa, sb in pair_blocks(panda):
@@ -307,4 +316,19 @@ def self_distance_xyz(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) ->
                 dx, dy, dz = x[a] - x[b], y[a] - y[b], z[a] - z[b]
                 d = jnp.sqrt(dx * dx + dy * dy + dz * dz) - (r[a] + r[b])
                 out = d if out is None else jnp.minimum(out, d)
+    return out
+
+
+def self_distance_rows(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
+    """self_distance_xyz with each row of a link-pair block (sphere a of link A against link B's spheres) reduced
+    with a `min`, then a running minimum over the rows: the same floats as self_distance_chain in a program that
+    XLA's CPU fusion keeps to a few loops."""
+    r = np.asarray(panda.sphere_radius)
+    out = None
+    for sa, sb in pair_blocks(panda):
+        for a in range(sa.start, sa.stop):
+            dx, dy, dz = x[a][None] - x[sb], y[a][None] - y[sb], z[a][None] - z[sb]  # (m_b, ...)
+            rr = (r[a] + r[sb]).reshape((-1,) + (1,) * (x.ndim - 1))
+            d = jnp.min(jnp.sqrt(dx * dx + dy * dy + dz * dz) - rr, axis=0)
+            out = d if out is None else jnp.minimum(out, d)
     return out

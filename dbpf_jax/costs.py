@@ -163,16 +163,25 @@ def link_frames(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
     """The 7 joints' link frames from the base frame R0 (3, 3, N), p0 (3, N) at joint positions qf (7, N) ->
     ((R7, p7), (Rs (7, 3, 3, N), ps (7, 3, N))): the last frame, and all seven stacked.
 
-    The chain unrolled, each joint's fixed transform and axis folded in while tracing where the model is known
-    (a model passed traced, e.g. as a jit argument, multiplies every term instead): the Panda's joint rotations
-    are signed permutations (but for 6e-17 terms from cos(pi/2), kept) and its axes all z, so most terms drop and
-    the whole chain is one fusion. One optimization barrier on the stacked frames makes their consumers (sphere
-    centres, tool frame, joint axes) read them rather than fuse the chain into each (10-30x slower on the CPU).
-    The `lax.scan` it replaced ran on the GPU as a while loop that copied its carry and sliced each joint's
-    transform out of a stacked constant, none of its zeros known to XLA: 5.2 ms + 1.2 ms of transposes of the
-    H100's 54 ms step (2026-12-23 12:12). Unrolled, the controller step at 500 episodes took 36.8 -> 31.2 ms on an
-    H100 (benchmarks/README.md, 2026-12-23 20:25), the commands bit for bit; on the CPU the frames may differ from
-    the scan's in the last bit or two, where the compiler contracts a multiply-add (FMA) in another place.
+    In the form that is fastest on the platform it is lowered for (`lax.platform_dependent`: only that platform's
+    form reaches XLA): the CPU's is link_frames_scan, every other's (the GPU's) link_frames_unrolled. The two agree
+    to the last bit or two (where the compiler contracts a multiply-add, FMA, in another place). On the GPU the
+    unrolled chain took the controller step at 500 episodes 36.8 -> 31.2 ms (H100); on the CPU the scan compiles
+    the step faster and runs one episode's step as fast or faster (benchmarks/README.md, 2026-12-23 20:25 and 23:15).
+    """
+    return jax.lax.platform_dependent(qf, R0, p0, cpu=lambda *a: link_frames_scan(panda, *a),
+                                      default=lambda *a: link_frames_unrolled(panda, *a))
+
+
+def link_frames_unrolled(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
+    """link_frames as the chain unrolled, each joint's fixed transform and axis folded in while tracing where the
+    model is known (a model passed traced, e.g. as a jit argument, multiplies every term instead): the Panda's
+    joint rotations are signed permutations (but for 6e-17 terms from cos(pi/2), kept) and its axes all z, so most
+    terms drop and the whole chain is one fusion. One optimization barrier on the stacked frames makes their
+    consumers (sphere centres, tool frame, joint axes) read them rather than fuse the chain into each (10-30x slower
+    on the CPU). The scan (link_frames_scan) ran on the GPU as a while loop that copied its carry and sliced each
+    joint's transform out of a stacked constant, none of its zeros known to XLA: 5.2 ms + 1.2 ms of transposes of
+    the H100's 54 ms step (2026-12-23 12:12).
     """
     dtype = qf.dtype
     T_np, u_np = collision.concrete(panda.T_parent_joint), collision.concrete(panda.axis)
@@ -195,10 +204,31 @@ def link_frames(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
     return (Rs[6], ps[6]), (Rs, ps)
 
 
+def link_frames_scan(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
+    """link_frames as a `lax.scan` over the joints, the link frame as its carry, each joint's transform and axis
+    sliced from the stacked model (which may be traced)."""
+    dtype = qf.dtype
+
+    def joint(carry, xs):
+        R, p = carry
+        Tj, u, c, s = xs  # (4, 4), (3,), (N,), (N,)
+        p = _apply(R, Tj[:3, 3]) + p
+        RA = _rotate(R, Tj[:3, :3])
+        v = 1.0 - c
+        Rj = [[c + u[0] * u[0] * v, u[0] * u[1] * v - u[2] * s, u[0] * u[2] * v + u[1] * s],
+              [u[1] * u[0] * v + u[2] * s, c + u[1] * u[1] * v, u[1] * u[2] * v - u[0] * s],
+              [u[2] * u[0] * v - u[1] * s, u[2] * u[1] * v + u[0] * s, c + u[2] * u[2] * v]]
+        R = jnp.stack([sum(RA[:, k, :] * Rj[k][b] for k in range(3)) for b in range(3)], axis=1)
+        return (R, p), (R, p)
+
+    xs = (panda.T_parent_joint[:7].astype(dtype), panda.axis.astype(dtype), jnp.cos(qf), jnp.sin(qf))
+    return jax.lax.scan(joint, (R0, p0), xs)
+
+
 def arm_state(panda: Panda, q: jax.Array, qd: jax.Array) -> ArmState:
     """Forward kinematics, tool velocity J_lin(q) qd and sphere centres, batch axes last.
 
-    The joint chain is link_frames' unrolled chain.
+    The joint chain is link_frames' (the scan on the CPU, the unrolled chain elsewhere).
 
     Args:
         panda: the model.

@@ -131,18 +131,60 @@ def test_coordinate_array_kinematics_match_robot(panda):
 
 
 
+def test_each_platforms_form_gives_the_same_floats(panda):
+    """The GPU's forms against the CPU's, on random joint states (exact zero angles among them) whose self distances
+    span 1 cm and more: the chained self distance bit for bit the rows', the unrolled joint chain within 3e-7 of the
+    scan's frames (the CPU's forms, which arm_state runs here, match robot.py in
+    test_coordinate_array_kinematics_match_robot)."""
+    rng = np.random.default_rng(12)
+    q = rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), size=(200, 7)).T.astype(np.float32)
+    q[:, :3] = 0.0
+    R0 = jnp.broadcast_to(jnp.eye(3)[:, :, None], (3, 3, 200))
+    p0 = jnp.zeros((3, 200))
+    scan = jax.jit(lambda q: costs.link_frames_scan(panda, q, R0, p0))(q)
+    unrolled = jax.jit(lambda q: costs.link_frames_unrolled(panda, q, R0, p0))(q)
+    for a, b in zip(jax.tree_util.tree_leaves(unrolled), jax.tree_util.tree_leaves(scan)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=3e-7)
+    spheres = jax.jit(lambda q: costs.arm_state(panda, q, jnp.zeros_like(q)).spheres)(q)  # (3, S, 200)
+    chain = np.asarray(jax.jit(lambda s: collision.self_distance_chain(panda, *s))(spheres))
+    rows = np.asarray(jax.jit(lambda s: collision.self_distance_rows(panda, *s))(spheres))
+    np.testing.assert_array_equal(chain, rows)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda s: collision.self_distance_xyz(panda, *s))(spheres)), rows)
+    assert np.ptp(chain) > 0.01
+
+
+def test_a_gpu_lowers_the_chains_and_the_cpu_the_rows_and_scan(panda):
+    """lax.platform_dependent hands XLA one form: lowered for CUDA (no GPU needed to lower), link_frames is the
+    unrolled chain (its optimization barrier, no while loop) and the self distance has no reduction; for the CPU,
+    the scan's while loop and the rows' reductions."""
+    q = jnp.zeros((7, 4))
+    R0, p0 = jnp.broadcast_to(jnp.eye(3)[:, :, None], (3, 3, 4)), jnp.zeros((3, 4))
+    s = jnp.zeros((3, len(np.asarray(panda.sphere_radius)), 4))
+
+    def text(f, *args, platform):
+        return jax.jit(f).trace(*args).lower(lowering_platforms=(platform,)).as_text()
+
+    fk = lambda q: costs.link_frames(panda, q, R0, p0)  # noqa: E731
+    sd = lambda s: collision.self_distance_xyz(panda, *s)  # noqa: E731
+    gpu_fk, cpu_fk = text(fk, q, platform="cuda"), text(fk, q, platform="cpu")
+    assert "optimization_barrier" in gpu_fk and "stablehlo.while" not in gpu_fk
+    assert "stablehlo.while" in cpu_fk and "optimization_barrier" not in cpu_fk
+    assert "stablehlo.reduce" not in text(sd, s, platform="cuda")
+    assert "stablehlo.reduce" in text(sd, s, platform="cpu")
+
+
 def test_link_frames_of_a_traced_model_match_the_folded_chain(panda):
-    """costs.link_frames folds the model's known joint transforms and axes while tracing; with them traced (jit
-    arguments) every term multiplies: the same frames to rounding. The folded chain matches robot.py's kinematics in
-    test_coordinate_array_kinematics_match_robot; here also R^T R = I in float64 and the last frame is Rs[6]."""
+    """costs.link_frames_unrolled folds the model's known joint transforms and axes while tracing; with them traced
+    (jit arguments) every term multiplies: the same frames to rounding. The folded chain matches the scan in
+    test_each_platforms_form_gives_the_same_floats; here also R^T R = I in float64 and the last frame is Rs[6]."""
     rng = np.random.default_rng(12)
     q = rng.uniform(np.asarray(panda.q_min), np.asarray(panda.q_max), size=(200, 7)).T.astype(np.float32)
     q[:, :3] = 0.0  # exact zeros of the joint angles too
     R0 = jnp.broadcast_to(jnp.asarray(panda.T_world_base[:3, :3], jnp.float32)[:, :, None], (3, 3, 200))
     p0 = jnp.broadcast_to(jnp.asarray(panda.T_world_base[:3, 3], jnp.float32)[:, None], (3, 200))
-    known = jax.jit(lambda q: costs.link_frames(panda, q, R0, p0))(q)
-    traced = jax.jit(lambda T, u, q: costs.link_frames(panda.replace(T_parent_joint=T, axis=u), q, R0, p0))(
-        panda.T_parent_joint, panda.axis, q)
+    known = jax.jit(lambda q: costs.link_frames_unrolled(panda, q, R0, p0))(q)
+    traced = jax.jit(lambda T, u, q: costs.link_frames_unrolled(panda.replace(T_parent_joint=T, axis=u), q, R0,
+                                                                p0))(panda.T_parent_joint, panda.axis, q)
     for a, b in zip(jax.tree_util.tree_leaves(traced), jax.tree_util.tree_leaves(known)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
     (R7, _), (Rs, _) = known
