@@ -5,6 +5,7 @@ one MPPI iteration at K = 500, H = 30; both branches of the depth-frame `lax.con
 of episodes on abstract inputs, without running it, and reports the compiled program's flops and bytes accessed
 per episode with their arithmetic intensity. The figures are those of the backend that compiles (this CPU's XLA
 fusion; a GPU's fusion moves fewer bytes), so they bound the intensity rather than measure a GPU's traffic.
+`temp_mb` is XLA's scratch memory for the whole batch's step (its buffer assignment, inputs and outputs apart).
 
     python benchmarks/controller_cost.py --batch 8 --out benchmarks/results/cpu
     python benchmarks/controller_cost.py --batch 500 --out DIR --hlo    # and the compiled program as text
@@ -87,11 +88,14 @@ def main(argv=None) -> int:
     ca = compiled.cost_analysis()
     ca = ca[0] if isinstance(ca, list) else ca
     flops, nbytes = float(ca["flops"]), float(ca["bytes accessed"])
+    ma = compiled.memory_analysis()  # XLA's buffer assignment: the step's scratch memory, apart from its inputs
+    temp_mb = None if ma is None else getattr(ma, "temp_size_in_bytes", 0) / 2**20
     c = cfg.controller.mppi
     res = dict(benchmark="controller_cost", variant=a.variant, device=jax.devices()[0].device_kind, batch=B,
                compile_s=t_compile, lower_s=t_lower,  # compile_s: tracing, lowering and XLA's compile together
                mppi_samples=c.num_samples, mppi_horizon=c.horizon, camera=[W, H],
-               flops_per_episode=flops / B, bytes_per_episode=nbytes / B, flops_per_byte=flops / nbytes)
+               flops_per_episode=flops / B, bytes_per_episode=nbytes / B, flops_per_byte=flops / nbytes,
+               temp_mb=temp_mb)
     a.out.mkdir(parents=True, exist_ok=True)
     if a.time:
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
