@@ -24,8 +24,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 import sys
+import time
 from pathlib import Path
 
 import jax
