@@ -24,19 +24,19 @@ from __future__ import annotations
 from dbpf_jax import collision, costs
 
 
-def _set(**forms) -> None:
-    for name, f in forms.items():
-        setattr(collision if name == "self_distance_xyz" else costs, name, f)
+def _install(module, name: str, form):
+    """A variant that puts `form` in place of module.name."""
+    return lambda: setattr(module, name, form)
 
 
 VARIANTS = {
     "base": lambda: None,
-    "rows": lambda: _set(self_distance_xyz=collision.self_distance_rows),
-    "scan": lambda: _set(link_frames=costs.link_frames_scan),
-    "rows_scan": lambda: _set(self_distance_xyz=collision.self_distance_rows, link_frames=costs.link_frames_scan),
-    "chain": lambda: _set(self_distance_xyz=collision.self_distance_chain),
-    "unrolled": lambda: _set(link_frames=costs.link_frames_unrolled),
+    "rows": _install(collision, "self_distance_xyz", collision.self_distance_rows),
+    "scan": _install(costs, "link_frames", costs.link_frames_scan),
+    "chain": _install(collision, "self_distance_xyz", collision.self_distance_chain),
+    "unrolled": _install(costs, "link_frames", costs.link_frames_unrolled),
 }
+VARIANTS["rows_scan"] = lambda: (VARIANTS["rows"](), VARIANTS["scan"]())
 
 
 def apply(name: str) -> None:

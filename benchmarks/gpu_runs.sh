@@ -202,23 +202,17 @@ for stage in "$@"; do
       # 2026-12-20 H200 rows were made); MPPI_CONFIGS="dbpf": that config alone; MPPI_VARIANTS="base rows_scan
       # base rows_scan": each of benchmarks/_variants.py's forms in its own process, in that order (a name may
       # repeat), all runs in $OUT/mppi_variants.json (rewritten after each run, so a call cut by its limit keeps them)
-      if [ -z "${MPPI_VARIANTS:-}" ]; then
-        for config in ${MPPI_CONFIGS:-dbpf storm}; do
-          python3 benchmarks/mppi.py --full --config $config ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --out "$OUT" 2>&1 \
-            | tail -12
+      vdir=/tmp/mppi_variants i=0  # with MPPI_VARIANTS each run in its own folder there, else straight to $OUT
+      rm -rf "$vdir"
+      for config in ${MPPI_CONFIGS:-dbpf storm}; do
+        for v in ${MPPI_VARIANTS:-base}; do
+          i=$((i + 1)) dir=$OUT
+          [ -n "${MPPI_VARIANTS:-}" ] && dir=$vdir/$(printf %02d $i)
+          python3 benchmarks/mppi.py --full --config $config ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --variant "$v" \
+            --out "$dir" 2>&1 | tail -12 | sed -u "s|^|[$i $config $v] |"
+          if [ -n "${MPPI_VARIANTS:-}" ]; then collect_json "$OUT/mppi_variants.json" "$vdir"/*/mppi*.json; fi
         done
-      else
-        vdir=/tmp/mppi_variants i=0
-        rm -rf "$vdir"
-        for config in ${MPPI_CONFIGS:-dbpf storm}; do
-          for v in $MPPI_VARIANTS; do
-            i=$((i + 1))
-            python3 benchmarks/mppi.py --full --config $config ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --variant "$v" \
-              --out "$vdir/$(printf %02d $i)" 2>&1 | grep -E '^latency|^batch' | sed -u "s|^|[$i $config $v] |"
-            collect_json "$OUT/mppi_variants.json" "$vdir"/*/mppi*.json
-          done
-        done
-      fi ;;
+      done ;;
     ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call). AB_VARIANTS="v1;v2;..."
       # runs each variant in its own process at once (AB_ARGS then holds only the rest, e.g. "--config table1"),
       # so their compiles and batches overlap on the GPU, and joins their files into agent_ab_merged.json

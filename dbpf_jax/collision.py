@@ -10,6 +10,8 @@ Sign convention: positive outside, negative inside (penetration depth), metres.
 
 from __future__ import annotations
 
+import functools
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -299,8 +301,8 @@ def self_distance_xyz(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) ->
     fusion splits the chain into hundreds of loops, the rows compile the controller step 2-3x faster and run one
     episode's step as fast or faster (benchmarks/README.md, 2026-12-23 20:25 and 23:15).
     """
-    return jax.lax.platform_dependent(x, y, z, cpu=lambda x, y, z: self_distance_rows(panda, x, y, z),
-                                      default=lambda x, y, z: self_distance_chain(panda, x, y, z))
+    return jax.lax.platform_dependent(x, y, z, cpu=functools.partial(self_distance_rows, panda),
+                                      default=functools.partial(self_distance_chain, panda))
 
 
 def self_distance_chain(panda: Panda, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:

@@ -7,6 +7,8 @@ or ablations change values, never shapes (no recompilation). All functions broad
 
 from __future__ import annotations
 
+import functools
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -169,8 +171,8 @@ def link_frames(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
     unrolled chain took the controller step at 500 episodes 36.8 -> 31.2 ms (H100); on the CPU the scan compiles
     the step faster and runs one episode's step as fast or faster (benchmarks/README.md, 2026-12-23 20:25 and 23:15).
     """
-    return jax.lax.platform_dependent(qf, R0, p0, cpu=lambda *a: link_frames_scan(panda, *a),
-                                      default=lambda *a: link_frames_unrolled(panda, *a))
+    return jax.lax.platform_dependent(qf, R0, p0, cpu=functools.partial(link_frames_scan, panda),
+                                      default=functools.partial(link_frames_unrolled, panda))
 
 
 def link_frames_unrolled(panda: Panda, qf: jax.Array, R0: jax.Array, p0: jax.Array):
