@@ -10,6 +10,8 @@ chunks after one warm-up chunk; the clock stops on jax.block_until_ready.
     python benchmarks/closed_loop.py --out results/           # CPU sizes: batch 1, 2; fast controller, 1 object
     python benchmarks/closed_loop.py --out results/ --full    # GPU sizes: batch 64 .. 4096; full controller, 11 objects
     python benchmarks/closed_loop.py --out results/ --full --variant NAME    # a candidate form (_variants.py)
+    python benchmarks/closed_loop.py --out results/ --full --batches 8192 --controller-group 512    # the
+        controller 512 episodes at a time (its scratch memory is most of the loop's), physics on all 8,192
 """
 
 from __future__ import annotations
@@ -90,8 +92,12 @@ def main(argv=None):
     ap.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax", help="MJX's JAX or Warp implementation")
     ap.add_argument("--variant", default="base",
                     help="the controller's form: base (as committed) or candidates of _variants.py joined by '+'")
+    ap.add_argument("--controller-group", type=int, default=None, metavar="G",
+                    help="the controller step G episodes at a time (LoopConfig.controller_group; default: the batch)")
     ap.add_argument("--out", type=Path, help="directory for closed_loop.json")
     a = ap.parse_args(argv)
+    if a.controller_group is not None and a.controller_group < 1:
+        raise SystemExit(f"--controller-group: allowed an integer >= 1; got {a.controller_group}")
     try:
         _variants.apply(a.variant)
     except ValueError as e:
@@ -102,7 +108,7 @@ def main(argv=None):
     else:
         cell, lc = Cell("middle", 1, "cluttered", "constant", 0.08), loop.LoopConfig.quality("fast")
         batches, chunks, chunk_ticks = a.batches or [1, 2], a.chunks or 1, a.chunk_ticks or 5
-    lc = dataclasses.replace(lc, chunk_ticks=chunk_ticks, mjx_impl=a.mjx_impl)
+    lc = dataclasses.replace(lc, chunk_ticks=chunk_ticks, mjx_impl=a.mjx_impl, controller_group=a.controller_group)
     t0 = time.perf_counter()
     ep = loop.Episodes(cell, "mjx", lc)
     t_build = time.perf_counter() - t0
@@ -112,6 +118,7 @@ def main(argv=None):
     res = dict(benchmark="closed_loop", device=f"{dev.platform}:{dev.device_kind}", n_devices=len(jax.devices()),
                host=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
                load_avg=os.getloadavg(), full=a.full, mjx_impl=a.mjx_impl, variant=a.variant,
+               controller_group=a.controller_group,
                cell=dataclasses.asdict(cell),
                camera=[c.intr.width, c.intr.height], mppi_samples=c.controller.mppi.num_samples,
                mppi_horizon=c.controller.mppi.horizon, build_s=t_build, rows=rows)

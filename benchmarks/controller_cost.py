@@ -6,11 +6,14 @@ of episodes on abstract inputs, without running it, and reports the compiled pro
 per episode with their arithmetic intensity. The figures are those of the backend that compiles (this CPU's XLA
 fusion; a GPU's fusion moves fewer bytes), so they bound the intensity rather than measure a GPU's traffic.
 `temp_mb` is XLA's scratch memory for the whole batch's step (its buffer assignment, inputs and outputs apart).
+`--group G` compiles the step as the MJX loop runs it under `LoopConfig.controller_group = G` (G episodes at a
+time in a scan); XLA's cost analysis then counts the scan's body once, so its flops and bytes are of one group.
 
     python benchmarks/controller_cost.py --batch 8 --out benchmarks/results/cpu
     python benchmarks/controller_cost.py --batch 500 --out DIR --hlo    # and the compiled program as text
     python benchmarks/controller_cost.py --batch 500 --out DIR --time 20    # and the step's run time
     python benchmarks/controller_cost.py --batch 500 --out DIR --time 20 --variant NAME    # a candidate form
+    python benchmarks/controller_cost.py --batch 500 --out DIR --time 20 --group 100    # 100 episodes at a time
 
 `--hlo` also writes the compiled module's text (controller_step_hlo.txt.gz: every fusion with its operands'
 shapes, layouts and source lines), to read which producers XLA fused into a costly kernel. `--time REPS` runs the
@@ -37,7 +40,7 @@ import numpy as np  # noqa: E402
 
 import _variants  # noqa: E402
 from _timing import timed  # noqa: E402
-from dbpf_jax import agent, loop, robot  # noqa: E402
+from dbpf_jax import agent, loop, loop_mjx, robot  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
@@ -51,6 +54,9 @@ def main(argv=None) -> int:
     ap.add_argument("--variant", default="base",
                     help="the controller's form to compile: base (as committed) or candidates of _variants.py, "
                          "joined by '+'")
+    ap.add_argument("--group", type=int, default=None, metavar="G",
+                    help="run the batch's step G episodes at a time (loop_mjx.grouped_vmap, as "
+                         "LoopConfig.controller_group does in the MJX loop); default: all at once")
     ap.add_argument("--compare", type=Path, metavar="DIR",
                     help="with --time: check the commands bit for bit against DIR/controller_step_out.npz")
     a = ap.parse_args(argv)
@@ -58,6 +64,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"--batch: allowed an integer >= 1; got {a.batch}")
     if a.time < 0:
         raise SystemExit(f"--time: allowed an integer >= 0 (0: do not run the step); got {a.time}")
+    if a.group is not None and a.group < 1:
+        raise SystemExit(f"--group: allowed an integer >= 1; got {a.group}")
     if a.compare is not None and not a.time:
         raise SystemExit("--compare: allowed only with --time REPS (the commands are those of a timed run)")
     if a.compare is not None and not (a.compare / "controller_step_out.npz").is_file():
@@ -81,7 +89,8 @@ def main(argv=None) -> int:
                         depth=spec((B, H, W)), marker=spec((B, 3)), has_marker=spec((B,), bool))
     abl = jax.tree_util.tree_map(lambda x: spec((B,) + jnp.shape(x), jnp.asarray(x).dtype), abl1)
     t0 = time.perf_counter()
-    lowered = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None))).lower(astate, obs, abl, spec((), bool))
+    v_step = loop_mjx.grouped_vmap(step, a.group, in_axes=(0, 0, 0, None))
+    lowered = jax.jit(v_step).lower(astate, obs, abl, spec((), bool))
     t_lower = time.perf_counter() - t0
     compiled = lowered.compile()
     t_compile = time.perf_counter() - t0
@@ -92,6 +101,7 @@ def main(argv=None) -> int:
     temp_mb = None if ma is None else getattr(ma, "temp_size_in_bytes", 0) / 2**20
     c = cfg.controller.mppi
     res = dict(benchmark="controller_cost", variant=a.variant, device=jax.devices()[0].device_kind, batch=B,
+               group=a.group,
                compile_s=t_compile, lower_s=t_lower,  # compile_s: tracing, lowering and XLA's compile together
                mppi_samples=c.num_samples, mppi_horizon=c.horizon, camera=[W, H],
                flops_per_episode=flops / B, bytes_per_episode=nbytes / B, flops_per_byte=flops / nbytes,

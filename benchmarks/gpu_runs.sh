@@ -192,8 +192,9 @@ for stage in "$@"; do
         ${SWEEP_ARGS:-} ;;
     bench)  # rows to $OUT/bench.log as they are measured (on 2026-12-21 a call cut at 450 s by its limit, with the
       # output piped through tail, brought back nothing); BENCH_BATCHES, default "256 1024 4096"
+      # BENCH_GROUP=G: the controller G episodes at a time (LoopConfig.controller_group), e.g. BENCH_BATCHES=8192
       python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${BENCH_BATCHES:-256 1024 4096} \
-        --out "$OUT" > "$OUT/bench.log" 2>&1
+        ${BENCH_GROUP:+--controller-group $BENCH_GROUP} --out "$OUT" > "$OUT/bench.log" 2>&1
       python3 benchmarks/env_throughput.py --backends mjx --batches 4096,8192 --ticks "${PHYSICS_TICKS:-20}" --out "$OUT" \
         >> "$OUT/bench.log" 2>&1
       grep -E '^\{|^wrote|Error' "$OUT/bench.log" | tail -20 ;;

@@ -41,10 +41,18 @@ class LoopConfig:
     n_layouts: int = 8
     chunk_ticks: int = 50  # MJX: ticks per jitted scan call (the host checks for early exit between calls)
     mjx_impl: str = "jax"  # MJX back end: MJX's JAX implementation, or "warp" (MuJoCo Warp; PyPI warp-lang)
+    # MJX: episodes per controller call. The controller step's scratch memory grows with the episodes it runs at
+    # once (~22 MB an episode at the full preset on the GPU), the rest of the tick's far less; a group bounds it:
+    # the tick's sensors and physics still run the whole batch at once, the controller ceil(B / group) groups one
+    # after the other (`loop_mjx.grouped_vmap`). None: the whole batch at once.
+    controller_group: int | None = None
 
     def __post_init__(self):
         if self.mjx_impl not in ("jax", "warp"):
             raise ValueError(f"LoopConfig.mjx_impl: allowed 'jax', 'warp'; got {self.mjx_impl!r}")
+        g = self.controller_group
+        if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 1):
+            raise ValueError(f"LoopConfig.controller_group: allowed None or an integer >= 1; got {g!r}")
 
     @staticmethod
     def quality(name: str) -> "LoopConfig":
@@ -336,8 +344,9 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
 
     run_batch.group = group
     # what the episodes' outcomes depend on, for the sweep's check that a resumed run adds trials of the same
-    # settings (the MJX implementation is recorded per trial, as the back end)
+    # settings (the MJX implementation is recorded per trial, as the back end; the controller group, like the
+    # batch, is how the episodes are run, not what they are)
     run_batch.settings = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(lc), default=repr)).items()
-                          if k != "mjx_impl"}
+                          if k not in ("mjx_impl", "controller_group")}
     run_batch.settings_absent = {f"agent.{k}": v for k, v in agent.ADDED_NEUTRAL.items()}
     return run_batch, backend, device, batch

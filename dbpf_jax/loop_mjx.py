@@ -4,9 +4,10 @@ The twin of `loop.run_cpu`: the same episode (same keys, same sensor rates, same
 physics, the wrist depth camera (`sensors.depth_image_mjx`) and the marker line of sight
 (`sensors.marker_line_of_sight`) inside one jitted program. Structure:
 
-  * `tick`: one 50 Hz control tick of ONE episode (marker frame at 30 Hz, depth frame every
-    `DBPFConfig.depth_every` ticks, `ep.step`, one env step). The tick index k is shared by the batch, so the
-    depth and marker flags are scalars and their `lax.cond`s stay real branches under vmap.
+  * `v_tick`: one 50 Hz control tick of the batch: `sense` (marker frame at 30 Hz, depth frame every
+    `DBPFConfig.depth_every` ticks) and `act` (one env step) vmapped over the episodes, and between them
+    `ep.step`, vmapped too, in groups of `LoopConfig.controller_group` episodes (`grouped_vmap`). The tick index
+    k is shared by the batch, so the depth and marker flags are scalars and their `lax.cond`s stay real branches.
   * `chunk`: `lax.scan` of the vmapped tick over `LoopConfig.chunk_ticks` ticks. A tick runs only while
     k < n_ticks and some episode is not done (success or unstable), exactly where `run_cpu` would stop.
   * `run_mjx`: the host loop over chunks, which stops as soon as every episode is done.
@@ -67,6 +68,54 @@ def wrist_depth(mx, data, wrist_cam: int, flange_body: int, intr) -> jax.Array:
     return sensors.depth_image_mjx(mx, d, T_world_camera, intr, bodyexclude=flange_body)
 
 
+def grouped_vmap(f, group: int | None, in_axes=0):
+    """`jax.vmap(f, in_axes)` that runs at most `group` elements of the batch at once: the batch (B > group) is
+    cut into S = ceil(B / group) groups of ceil(B / S) and a `lax.scan` runs them one after the other, so f's
+    intermediates live for one group at a time (XLA's scratch memory scales with the group, not the batch).
+
+    Group s holds elements s, s + S, s + 2 S, ... (strided, not contiguous): a batch sharded contiguously over
+    devices keeps every group spread over all of them, so each device runs its share of every group. A batch that
+    is no whole number of groups is padded with copies of its last element, and the padding dropped. in_axes:
+    0 or None for each positional argument (a pytree per argument, mapped along its leading axis, or closed
+    over); outputs are mapped along their leading axis. group None, or B <= group: plain vmap.
+    """
+    if group is not None and (isinstance(group, bool) or not isinstance(group, int) or group < 1):
+        raise ValueError(f"group: allowed None or an integer >= 1; got {group!r}")
+    vf = jax.vmap(f, in_axes=in_axes)
+    if group is None:
+        return vf
+
+    def run(*args):
+        axes = (in_axes,) * len(args) if not isinstance(in_axes, (tuple, list)) else tuple(in_axes)
+        if len(axes) != len(args) or any(a not in (0, None) for a in axes):
+            raise ValueError(f"in_axes: allowed 0 or None per argument ({len(args)}); got {in_axes!r}")
+        mapped = [i for i, a in enumerate(axes) if a == 0]
+        leaves = jax.tree_util.tree_leaves([args[i] for i in mapped])
+        if not leaves:
+            raise ValueError("in_axes: allowed at least one mapped argument; got none")
+        B = leaves[0].shape[0]
+        if B <= group:
+            return vf(*args)
+        S = math.ceil(B / group)
+        G = math.ceil(B / S)
+
+        def split(x):  # (B, ...) -> (S, G, ...): group s = elements s, s + S, ...
+            if S * G > B:
+                x = jnp.concatenate([x, jnp.repeat(x[-1:], S * G - B, axis=0)])
+            return x.reshape(G, S, *x.shape[1:]).swapaxes(0, 1)
+
+        def one(_, xs):
+            full = list(args)
+            for i, x in zip(mapped, xs):
+                full[i] = x
+            return None, vf(*full)
+
+        _, ys = jax.lax.scan(one, None, [jax.tree_util.tree_map(split, args[i]) for i in mapped])
+        return jax.tree_util.tree_map(lambda y: y.swapaxes(0, 1).reshape(S * G, *y.shape[2:])[:B], ys)
+
+    return run
+
+
 def _tick_tables(ep: Episodes) -> tuple[np.ndarray, np.ndarray]:
     """(n_ticks,) float32 episode time and (n_ticks,) bool marker-frame flags, computed as run_cpu does."""
     t = jnp.asarray(np.arange(ep.n_ticks) * ep.dt)  # k * dt in float64, then float32 like jnp.asarray(k * dt)
@@ -99,8 +148,8 @@ def _make_fns(ep: Episodes, record: bool):
         return dict(env=es, agent=ep.init(jnp.asarray(q, jnp.float32), k_ctrl), marker_state=sensors.marker_init(),
                     marker=jnp.zeros(3, jnp.float32), k_sens=k_sens, mode_max=jnp.asarray(0, jnp.int32))
 
-    def tick(k, c, abl, dyn):
-        """One control tick of one episode; k () int32 is the batch's shared tick index."""
+    def sense(k, c, dyn):
+        """One episode's observation at tick k (() int32, the batch's shared tick index), and its marker filter."""
         p = with_dyn(dyn)
         es = c["env"]
         obs = sim.observe(p, es)
@@ -130,13 +179,24 @@ def _make_fns(ep: Episodes, record: bool):
         o = agent.DBPFObs(t=t, q=jnp.asarray(obs["q"], jnp.float32), qd=jnp.asarray(obs["qd"], jnp.float32),
                           force=jnp.asarray(obs["contact_force"], jnp.float32), attached=obs["attached"] >= 0,
                           depth=depth, marker=marker, has_marker=has_marker)
-        astate, cmd = ep.step(c["agent"], o, abl, depth_tick)
-        es = sim.step(p, es, sim.Command(q=cmd.q, qd=cmd.qd, vacuum=cmd.vacuum))
+        return o, ms
+
+    def act(c, dyn, astate, cmd, ms, marker):
+        """One episode's env step under the controller's command, and the tick's new state and trace row."""
+        p = with_dyn(dyn)
+        es = sim.step(p, c["env"], sim.Command(q=cmd.q, qd=cmd.qd, vacuum=cmd.vacuum))
         new = dict(env=es, agent=astate, marker_state=ms, marker=marker, k_sens=c["k_sens"],
                    mode_max=jnp.maximum(c["mode_max"], cmd.mode.astype(jnp.int32)))
         return new, (cmd.mode, es.data.qpos[np.array(p.ids["arm_qpos"])], cmd.T_target, cmd.q)
 
-    v_tick = jax.vmap(tick, in_axes=(None, 0, 0, 0))  # per episode: state, ablation switches, (motion, speed)
+    # per episode: state, ablation switches, (motion, speed); the controller in groups of ep.cfg.controller_group
+    # episodes (its scratch memory is most of the tick's), the sensors and the physics on the whole batch at once
+    v_step = grouped_vmap(ep.step, ep.cfg.controller_group, in_axes=(0, 0, 0, None))
+
+    def v_tick(k, c, abl, dyn):
+        o, ms = jax.vmap(sense, in_axes=(None, 0, 0))(k, c, dyn)
+        astate, cmd = v_step(c["agent"], o, abl, k % cfg.depth_every == 0)
+        return jax.vmap(act)(c, dyn, astate, cmd, ms, o.marker)
 
     def all_done(c):
         m = c["env"].tick.metrics

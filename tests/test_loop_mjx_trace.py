@@ -2,7 +2,7 @@
 
 In a child process with two host devices: the chunk program of a batch that mixes DBPF variants and motion
 profiles (per-episode arguments) keeps the state's shapes, and lowering it over a two-device mesh splits every
-per-episode input along the episode axis.
+per-episode input along the episode axis; the same with the controller run in groups (LoopConfig.controller_group).
 """
 
 import json
@@ -36,7 +36,16 @@ same = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: a.shape == b.s
 sh = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), t)
 lowered = chunk.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))
 text = lowered.as_text()
-print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same),
+# the controller two episodes at a time (LoopConfig.controller_group): the same state out, over the same mesh
+ep2 = loop.Episodes(cell, "mjx", dataclasses.replace(lc, controller_group=2))
+_, chunk2 = loop_mjx._fns(ep2, False)
+lowered2 = chunk2.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trace: its out_info, its text
+same2 = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: a.shape == b.shape and a.dtype == b.dtype,
+                                                      lowered2.out_info[0][2], state))
+text2 = lowered2.as_text()
+print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same), same2=bool(same2),
+                      whiles=text.count("stablehlo.while"), whiles2=text2.count("stablehlo.while"),
+                      split2=text2.count('sdy.sharding<@mesh, [{{"ep"}}') + text2.count("devices=[2"),
                       motion=np.asarray(dyn[0]).tolist(), vm=np.asarray(abl.vm).tolist(),
                       rs=np.asarray(abl.rs).tolist(), speed=np.asarray(dyn[1]).tolist(),
                       split=text.count('sdy.sharding<@mesh, [{{"ep"}}') + text.count("devices=[2"),
@@ -59,3 +68,6 @@ def test_chunk_traces_with_per_episode_arguments_and_shards_over_two_devices(tmp
     assert r["vm"] == [1.0, 1.0, 0.0, 0.0] and r["rs"] == [1.0, 0.0, 1.0, 1.0]
     assert abs(r["speed"][2][0] - 0.06) < 1e-6 and abs(r["speed"][2][1] - 0.10) < 1e-6
     assert r["split"] >= r["n_args"]  # every per-episode input is split over the two devices along "ep"
+    # with controller_group=2 the 4 episodes' controller runs as a scan of two groups (more while loops), and the
+    # chunk keeps the state's shapes and its split over the two devices
+    assert r["same2"] and r["whiles2"] > r["whiles"] and r["split2"] >= r["n_args"]

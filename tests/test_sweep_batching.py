@@ -1,6 +1,7 @@
 """Sweep batching: cells that differ only in motion share one scene and program; batches shrink to fit memory."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -62,3 +63,61 @@ def test_fit_batch_shrinks_to_the_memory_limit(monkeypatch):
     assert loop_mjx.fit_batch(None, 100, devices=devices)[0] == 100  # fits: unchanged
     monkeypatch.setattr(loop_mjx, "device_memory_limit", lambda devices=None: None)
     assert loop_mjx.fit_batch(None, 4096, devices=devices) == (4096, None)  # CPU: no limit reported
+
+
+def _grouped_case():
+    """An elementwise per-episode function with an unmapped flag and pytree arguments and outputs, on 11 episodes."""
+    def f(a, b, flag):
+        y = jnp.sin(a["x"]) * b + jnp.cos(a["m"][:, 0])
+        return jax.lax.cond(flag, lambda: y, lambda: -y), {"s": jnp.tanh(a["m"]) * 2.0}
+
+    k = jax.random.PRNGKey(0)
+    a = {"x": jax.random.normal(k, (11, 3)), "m": jax.random.normal(jax.random.fold_in(k, 1), (11, 3, 4))}
+    b = jax.random.normal(jax.random.fold_in(k, 2), (11, 3))
+    return f, (a, b)
+
+
+@pytest.mark.parametrize("group", [None, 1, 2, 3, 4, 5, 11, 20])
+def test_grouped_vmap_gives_vmaps_floats_for_any_group(group):
+    """loop_mjx.grouped_vmap against jax.vmap (both jitted), for groups that divide 11 episodes, that do not (the
+    padding dropped) and that hold the batch whole, under both branches of the unmapped flag: each episode's
+    outputs in its place, within an ulp. Not bit for bit: XLA's CPU code evaluates sin and cos in vector lanes
+    and in a scalar tail loop, so a float may move by an ulp with the batch's width (as between two batch sizes
+    under plain vmap); an episode out of place would move by O(1)."""
+    f, (a, b) = _grouped_case()
+    for flag in (True, False):
+        ref = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(a, b, flag)
+        out = jax.jit(loop_mjx.grouped_vmap(f, group, in_axes=(0, 0, None)))(a, b, flag)
+        assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(ref)
+        for u, v in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(ref)):
+            assert u.shape == v.shape
+            np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=3e-7, atol=2e-7)
+
+
+def test_grouped_vmap_holds_one_groups_intermediates():
+    """XLA's planned scratch memory (the CPU's buffer assignment) of a function with a large intermediate falls
+    with the group: the groups run one after the other, each group's intermediates freed before the next."""
+    def f(x):
+        big = jnp.outer(x, x)[None] * jnp.arange(1, 9.0)[:, None, None]  # (8, 256, 256) an episode
+        return jnp.sum(jnp.sin(big), axis=(1, 2))
+
+    x = jax.ShapeDtypeStruct((16, 256), jnp.float32)
+
+    def temp(group):
+        return jax.jit(loop_mjx.grouped_vmap(f, group)).lower(x).compile().memory_analysis().temp_size_in_bytes
+
+    per_episode = 8 * 256 * 256 * 4
+    whole, by4 = temp(None), temp(4)
+    assert whole >= 8 * per_episode  # the batch's intermediates held at once (XLA fuses part of them away)
+    assert by4 <= whole / 3 and by4 < 5 * per_episode  # about one group of 4 episodes
+
+
+def test_grouped_vmap_and_loop_config_refuse_a_bad_group():
+    f, (a, b) = _grouped_case()
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="group: allowed None or an integer >= 1"):
+            loop_mjx.grouped_vmap(f, bad)
+        with pytest.raises(ValueError, match="LoopConfig.controller_group: allowed None or an integer >= 1"):
+            loop.LoopConfig(controller_group=bad)
+    with pytest.raises(ValueError, match="in_axes: allowed 0 or None per argument"):
+        loop_mjx.grouped_vmap(f, 2, in_axes=(0, 1, None))(a, b, True)
