@@ -216,9 +216,16 @@ def make_params(sc: scene.Scene, cfg: EnvConfig = EnvConfig(), mx=None) -> Param
 # ----------------------------------------------------------------------------------------- geometry
 
 
+def _vec_mat(v: jax.Array, M: jax.Array) -> jax.Array:
+    """v @ M for vectors v (..., 3) and one (3, 3) M, as three multiply-adds: elementwise, so XLA fuses it with
+    what reads it (a K = 3 matmul is a kernel of its own on a GPU, writes its (..., 3) products, and runs in
+    TF32 there by default: ~0.5 mm at a metre)."""
+    return v[..., 0:1] * M[0] + v[..., 1:2] * M[1] + v[..., 2:3] * M[2]
+
+
 def box_sdf(p: jax.Array, c: jax.Array, R: jax.Array, h: jax.Array) -> jax.Array:
     """Signed distance of points p (..., 3) to a box (centre c (3,), rotation R (3, 3), half sizes h (3,))."""
-    q = jnp.abs((p - c) @ R) - h
+    q = jnp.abs(_vec_mat(p - c, R)) - h
     return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
 
 
@@ -318,7 +325,8 @@ def robot_env_distances(p: Params, geom_xpos, geom_xmat) -> jax.Array:
     # each link's points by a static slice: no per-point gather of the link's pose, and no segment_min, which
     # lowers to a scatter-min (here ~3,900 updates into each link-box pair)
     spans = list(zip((0, *p.link_ends[:-1]), p.link_ends))
-    x = jnp.concatenate([p.link_pts[lo:hi] @ geom_xmat[g].T + geom_xpos[g] for g, (lo, hi) in zip(rg[:7], spans)])
+    x = jnp.concatenate([_vec_mat(p.link_pts[lo:hi], geom_xmat[g].T) + geom_xpos[g]
+                         for g, (lo, hi) in zip(rg[:7], spans)])
     d_pts = jax.vmap(lambda c, R, h: box_sdf(x, c, R, h), out_axes=1)(c, R, h)  # (P, B)
     d_links = jnp.stack([d_pts[lo:hi].min(axis=0) for lo, hi in spans])
     return jnp.concatenate([d_links, d_tool])

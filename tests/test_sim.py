@@ -43,6 +43,24 @@ def test_capsule_box_distance_matches_dense_sampling():
             assert got[i, j] == pytest.approx(sdf.min() - r[i], abs=2e-4)
 
 
+def test_box_sdf_is_float32_exact_and_lowers_without_a_matmul():
+    """sim.box_sdf against the float64 NumPy SDF at random boxes and points (within float32 rounding), and the
+    contact check's points in the box SDF lowered for CUDA (no GPU needed) with no dot_general: the rotations
+    are multiply-adds, not K = 3 matmuls (a GPU runs those in TF32 by default, and as kernels of their own)."""
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-1.0, 1.0, (500, 3))
+    for _ in range(8):
+        c, h = rng.uniform(-0.5, 0.5, 3), rng.uniform(0.01, 0.4, 3)
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        q = np.abs((p - c) @ R) - h
+        ref = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
+        got = np.asarray(sim.box_sdf(*(jnp.asarray(x, jnp.float32) for x in (p, c, R, h))))
+        np.testing.assert_allclose(got, ref, atol=1e-6)
+    sdf = lambda x, c, R, h: jax.vmap(lambda c, R, h: sim.box_sdf(x, c, R, h))(c, R, h)  # noqa: E731
+    args = (jnp.zeros((64, 3)), jnp.zeros((5, 3)), jnp.zeros((5, 3, 3)), jnp.ones((5, 3)))
+    assert "dot_general" not in jax.jit(sdf).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+
+
 def test_robot_env_distances_match_c_mujoco_on_the_link_meshes():
     """The arm links' distances to the bin and static boxes against C MuJoCo's mj_geomDistance on the links'
     collision meshes (sim_cpu.MeshProbe), at random arm configurations; the camera, tool and cup rows against
