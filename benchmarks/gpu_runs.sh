@@ -7,7 +7,8 @@
 #   table1    Table I (5 methods), 100 trials a cell, MJX, full preset
 #   table2    Table II's DBPF rows, 100 trials a cell (the baselines run on the C MuJoCo back end)
 #   table3    Table III, 100 trials a cell
-#   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes
+#   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes (BENCH_BATCHES; BENCH_GROUP=G:
+#             the loop's controller G episodes at a time)
 #   mppi      benchmarks/mppi.py --full at DBPF's controller settings and at STORM's (--config storm)
 #   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes (PROFILE_TRACE=1:
 #             and per XLA op, where the controller's and the env step's device time goes)
@@ -41,7 +42,8 @@
 #
 # The sweeps run their episodes on MJX's Warp implementation once the warp stage has installed it (H100: 46x the
 # JAX implementation's physics throughput, and at least 1.5x its closed-loop rate at 100-300 episodes), else on JAX;
-# MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf"; MAX_TRIALS=N runs
+# MJX_IMPL=jax|warp overrides. SWEEP_ARGS adds sweep arguments, e.g. "--batch 300 --methods dbpf" (or "--batch
+# 4096 --controller-group 512": the controller 512 episodes at a time, its memory then that of 512); MAX_TRIALS=N runs
 # at most N pending trials (whole batches: size it so they end inside the call); TABLE2_STEM names table2's database;
 # OBJECTS=11 runs only that column of table2; TABLE3_STEM and BINS=large (only that bin) do the same for table3,
 # and ARRANGEMENTS=neat (only that half);

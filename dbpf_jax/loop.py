@@ -290,15 +290,15 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
 
 
 def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None = None, quality: str = "full",
-                      mjx_impl: str = "jax"):
+                      mjx_impl: str = "jax", controller_group: int | None = None):
     """A `sweep.BatchRunner` for `cfg`, and the back end, device name and batch size it uses (mjx_impl: MJX's
-    "jax" or "warp" implementation)."""
+    "jax" or "warp" implementation; controller_group: `LoopConfig.controller_group`, MJX only)."""
     platform = jax.default_backend()
     if backend == "auto":
         backend = "mjx" if platform == "gpu" else "cpu"
     if backend not in ("mjx", "cpu"):
         raise ValueError(f"backend: allowed 'auto', 'mjx', 'cpu'; got {backend!r}")
-    lc = dataclasses.replace(LoopConfig.quality(quality), mjx_impl=mjx_impl)
+    lc = dataclasses.replace(LoopConfig.quality(quality), mjx_impl=mjx_impl, controller_group=controller_group)
     device = f"{platform}:{jax.devices()[0].device_kind}"
     if batch is None:
         batch = 8 if backend == "cpu" else 1024

@@ -66,6 +66,8 @@ def test_sweep_cli_names_a_bad_filter():
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--max-trials", "0"])
     with pytest.raises(SystemExit, match="--shard: allowed I/N"):
         dbpf(["sweep", "table2", "--db", "unused.sqlite", "--shard", "2/2"])
+    with pytest.raises(SystemExit, match="--controller-group: allowed an integer >= 1; got 0"):
+        dbpf(["sweep", "table2", "--db", "unused.sqlite", "--controller-group", "0"])
 
 
 def test_bins_and_objects_filters_keep_only_those_cells():
@@ -206,7 +208,8 @@ def test_a_database_from_before_the_settings_and_code_columns_resumes_and_gains_
 
 def test_the_batch_runner_carries_its_settings():
     """make_batch_runner's settings are the loop config's, JSON round-tripped, without the MJX implementation (the
-    trials' back end column records it): so a changed default of the task model shows up by name."""
+    trials' back end column records it) and the controller group: so a changed default of the task model shows up
+    by name, and a database resumes under another group or batch."""
     import dataclasses
 
     from dbpf_jax.experiments import builtin_configs, load_config
@@ -214,8 +217,9 @@ def test_the_batch_runner_carries_its_settings():
     from dbpf_jax.results import settings_diff
 
     cfg = load_config(builtin_configs()["table1"])
-    run = make_batch_runner(cfg, backend="cpu", quality="fast", mjx_impl="warp")[0]
-    assert "mjx_impl" not in run.settings
+    run = make_batch_runner(cfg, backend="cpu", quality="fast", mjx_impl="warp", controller_group=64)[0]
+    assert "mjx_impl" not in run.settings and "controller_group" not in run.settings  # how, not what, is run
+    assert run.settings == make_batch_runner(cfg, backend="cpu", quality="fast")[0].settings
     assert run.settings["agent"]["task"]["shift_needs_loss"] == LoopConfig.quality("fast").agent.task.shift_needs_loss
     assert run.settings["n_layouts"] == 2
     full = make_batch_runner(cfg, backend="cpu", quality="full")[0].settings

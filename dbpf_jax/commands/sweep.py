@@ -26,6 +26,9 @@ def add_arguments(p):
                    help="controller preset: the paper's settings, or a small one (low resolution, small K) for tests")
     p.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax",
                    help="MJX back end: MJX's JAX implementation or MuJoCo Warp (needs warp-lang; CUDA GPU or CPU)")
+    p.add_argument("--controller-group", type=int, default=None, metavar="G",
+                   help="MJX: run the controller step G episodes at a time (its scratch memory, most of a batch's, "
+                        "then scales with G, not the batch; LoopConfig.controller_group); default: the whole batch")
     p.add_argument("--max-trials", type=int, default=None,
                    help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
                         "call; the rest follow into the same database)")
@@ -90,12 +93,15 @@ def main(args) -> int:
             ok = False
         if not ok:
             raise SystemExit(f"--shard: allowed I/N with 0 <= I < N (e.g. 0/3); got {args.shard!r}")
+    if args.controller_group is not None and args.controller_group < 1:
+        raise SystemExit(f"--controller-group: allowed an integer >= 1; got {args.controller_group}")
     if args.max_trials is not None and args.max_trials < 1:
         raise SystemExit(f"--max-trials: allowed an integer >= 1; got {args.max_trials}")
     from dbpf_jax.loop import make_batch_runner
 
     runner, backend, device, batch = make_batch_runner(cfg, backend=args.backend, batch=args.batch,
-                                                       quality=args.quality, mjx_impl=args.mjx_impl)
+                                                       quality=args.quality, mjx_impl=args.mjx_impl,
+                                                       controller_group=args.controller_group)
     if backend == "mjx" and args.mjx_impl == "warp":
         backend = "mjx-warp"
     from dbpf_jax.sweep import SettingsChanged, run_sweep
