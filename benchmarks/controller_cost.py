@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 
 import _variants  # noqa: E402
 from _timing import timed  # noqa: E402
-from dbpf_jax import agent, loop, loop_mjx, robot  # noqa: E402
+from dbpf_jax import agent, loop, robot  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
                     help="the controller's form to compile: base (as committed) or candidates of _variants.py, "
                          "joined by '+'")
     ap.add_argument("--group", type=int, default=None, metavar="G",
-                    help="run the batch's step G episodes at a time (loop_mjx.grouped_vmap, as "
+                    help="run the batch's step G episodes at a time (loop.grouped_vmap, as "
                          "LoopConfig.controller_group does in the MJX loop); default: all at once")
     ap.add_argument("--compare", type=Path, metavar="DIR",
                     help="with --time: check the commands bit for bit against DIR/controller_step_out.npz")
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
                         depth=spec((B, H, W)), marker=spec((B, 3)), has_marker=spec((B,), bool))
     abl = jax.tree_util.tree_map(lambda x: spec((B,) + jnp.shape(x), jnp.asarray(x).dtype), abl1)
     t0 = time.perf_counter()
-    v_step = loop_mjx.grouped_vmap(step, a.group, in_axes=(0, 0, 0, None))
+    v_step = loop.grouped_vmap(step, a.group, in_axes=(0, 0, 0, None))
     lowered = jax.jit(v_step).lower(astate, obs, abl, spec((), bool))
     t_lower = time.perf_counter() - t0
     compiled = lowered.compile()

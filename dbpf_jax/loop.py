@@ -41,10 +41,11 @@ class LoopConfig:
     n_layouts: int = 8
     chunk_ticks: int = 50  # MJX: ticks per jitted scan call (the host checks for early exit between calls)
     mjx_impl: str = "jax"  # MJX back end: MJX's JAX implementation, or "warp" (MuJoCo Warp; PyPI warp-lang)
-    # MJX: episodes per controller call. The controller step's scratch memory grows with the episodes it runs at
-    # once (~22 MB an episode at the full preset on the GPU), the rest of the tick's far less; a group bounds it:
-    # the tick's sensors and physics still run the whole batch at once, the controller ceil(B / group) groups one
-    # after the other (`loop_mjx.grouped_vmap`). None: the whole batch at once.
+    # Episodes per controller call (both back ends). The controller step's scratch memory grows with the episodes
+    # it runs at once (~22 MB an episode at the full preset on the GPU), the rest of the tick's far less; a group
+    # bounds it: the tick's sensors and physics still run the whole batch at once, the controller ceil(B / group)
+    # groups one after the other (`grouped_vmap`). None: the whole batch at once. On a 2-core CPU the grouped step
+    # is also faster (its working set nearer the caches): CPU_CONTROLLER_GROUP, the CPU sweeps' default.
     controller_group: int | None = None
 
     def __post_init__(self):
@@ -196,6 +197,54 @@ class Episodes:
         return out
 
 
+def grouped_vmap(f, group: int | None, in_axes=0):
+    """`jax.vmap(f, in_axes)` that runs at most `group` elements of the batch at once: the batch (B > group) is
+    cut into S = ceil(B / group) groups of ceil(B / S) and a `lax.scan` runs them one after the other, so f's
+    intermediates live for one group at a time (XLA's scratch memory scales with the group, not the batch).
+
+    Group s holds elements s, s + S, s + 2 S, ... (strided, not contiguous): a batch sharded contiguously over
+    devices keeps every group spread over all of them, so each device runs its share of every group. A batch that
+    is no whole number of groups is padded with copies of its last element, and the padding dropped. in_axes:
+    0 or None for each positional argument (a pytree per argument, mapped along its leading axis, or closed
+    over); outputs are mapped along their leading axis. group None, or B <= group: plain vmap.
+    """
+    if group is not None and (isinstance(group, bool) or not isinstance(group, int) or group < 1):
+        raise ValueError(f"group: allowed None or an integer >= 1; got {group!r}")
+    vf = jax.vmap(f, in_axes=in_axes)
+    if group is None:
+        return vf
+
+    def run(*args):
+        axes = (in_axes,) * len(args) if not isinstance(in_axes, (tuple, list)) else tuple(in_axes)
+        if len(axes) != len(args) or any(a not in (0, None) for a in axes):
+            raise ValueError(f"in_axes: allowed 0 or None per argument ({len(args)}); got {in_axes!r}")
+        mapped = [i for i, a in enumerate(axes) if a == 0]
+        leaves = jax.tree_util.tree_leaves([args[i] for i in mapped])
+        if not leaves:
+            raise ValueError("in_axes: allowed at least one mapped argument; got none")
+        B = leaves[0].shape[0]
+        if B <= group:
+            return vf(*args)
+        S = math.ceil(B / group)
+        G = math.ceil(B / S)
+
+        def split(x):  # (B, ...) -> (S, G, ...): group s = elements s, s + S, ...
+            if S * G > B:
+                x = jnp.concatenate([x, jnp.repeat(x[-1:], S * G - B, axis=0)])
+            return x.reshape(G, S, *x.shape[1:]).swapaxes(0, 1)
+
+        def one(_, xs):
+            full = list(args)
+            for i, x in zip(mapped, xs):
+                full[i] = x
+            return None, vf(*full)
+
+        _, ys = jax.lax.scan(one, None, [jax.tree_util.tree_map(split, args[i]) for i in mapped])
+        return jax.tree_util.tree_map(lambda y: y.swapaxes(0, 1).reshape(S * G, *y.shape[2:])[:B], ys)
+
+    return run
+
+
 # ----------------------------------------------------------------------------------------- CPU back end
 
 
@@ -215,7 +264,7 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
     B = len(seeds)
     astate = jax.jit(jax.vmap(c_init))(jnp.asarray(obs["q"], jnp.float32), k_ctrl)
     mstate = jax.vmap(lambda _: sensors.marker_init())(jnp.arange(B))
-    step = jax.jit(jax.vmap(c_step, in_axes=(0, 0, None, None)))
+    step = jax.jit(grouped_vmap(c_step, ep.cfg.controller_group, in_axes=(0, 0, None, None)))
     m_obs = jax.jit(jax.vmap(sensors.marker_observe))
     noise = jax.jit(jax.vmap(lambda d, k: sensors.add_depth_noise(d, k, cfg.intr)))
     H, W = cfg.intr.height, cfg.intr.width
@@ -289,15 +338,24 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
 # ----------------------------------------------------------------------------------------- batch runner
 
 
+# Episodes per controller call of the CPU sweeps (2-core CPU, full preset, controller_cost.py --time 10, median
+# of 10: batch 8 whole 294-323 ms a step, groups of 1 175, 2 184-196, 4 221 ms; batch 16 whole 618-663, 4 367-370,
+# 2 345 ms; groups of 2 at batch 8 give the whole batch's commands bit for bit, 2026-12-24)
+CPU_CONTROLLER_GROUP = 2
+
+
 def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None = None, quality: str = "full",
                       mjx_impl: str = "jax", controller_group: int | None = None):
     """A `sweep.BatchRunner` for `cfg`, and the back end, device name and batch size it uses (mjx_impl: MJX's
-    "jax" or "warp" implementation; controller_group: `LoopConfig.controller_group`, MJX only)."""
+    "jax" or "warp" implementation; controller_group: `LoopConfig.controller_group`, default None on MJX and
+    CPU_CONTROLLER_GROUP on the C MuJoCo back end)."""
     platform = jax.default_backend()
     if backend == "auto":
         backend = "mjx" if platform == "gpu" else "cpu"
     if backend not in ("mjx", "cpu"):
         raise ValueError(f"backend: allowed 'auto', 'mjx', 'cpu'; got {backend!r}")
+    if controller_group is None and backend == "cpu":
+        controller_group = CPU_CONTROLLER_GROUP
     lc = dataclasses.replace(LoopConfig.quality(quality), mjx_impl=mjx_impl, controller_group=controller_group)
     device = f"{platform}:{jax.devices()[0].device_kind}"
     if batch is None:

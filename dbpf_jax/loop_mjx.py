@@ -28,7 +28,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from dbpf_jax import agent, sensors, sim, task
-from dbpf_jax.loop import Episodes
+from dbpf_jax.loop import Episodes, grouped_vmap
 from dbpf_jax.sweep import TrialResult
 
 DEPTH_KEY_OFFSET = 100000  # fold_in offset of the depth-noise keys (as run_cpu)
@@ -66,54 +66,6 @@ def wrist_depth(mx, data, wrist_cam: int, flange_body: int, intr) -> jax.Array:
     d = _kinematics(mx, data)
     T_world_camera = _camera_pose(d.cam_xpos[wrist_cam], d.cam_xmat[wrist_cam])
     return sensors.depth_image_mjx(mx, d, T_world_camera, intr, bodyexclude=flange_body)
-
-
-def grouped_vmap(f, group: int | None, in_axes=0):
-    """`jax.vmap(f, in_axes)` that runs at most `group` elements of the batch at once: the batch (B > group) is
-    cut into S = ceil(B / group) groups of ceil(B / S) and a `lax.scan` runs them one after the other, so f's
-    intermediates live for one group at a time (XLA's scratch memory scales with the group, not the batch).
-
-    Group s holds elements s, s + S, s + 2 S, ... (strided, not contiguous): a batch sharded contiguously over
-    devices keeps every group spread over all of them, so each device runs its share of every group. A batch that
-    is no whole number of groups is padded with copies of its last element, and the padding dropped. in_axes:
-    0 or None for each positional argument (a pytree per argument, mapped along its leading axis, or closed
-    over); outputs are mapped along their leading axis. group None, or B <= group: plain vmap.
-    """
-    if group is not None and (isinstance(group, bool) or not isinstance(group, int) or group < 1):
-        raise ValueError(f"group: allowed None or an integer >= 1; got {group!r}")
-    vf = jax.vmap(f, in_axes=in_axes)
-    if group is None:
-        return vf
-
-    def run(*args):
-        axes = (in_axes,) * len(args) if not isinstance(in_axes, (tuple, list)) else tuple(in_axes)
-        if len(axes) != len(args) or any(a not in (0, None) for a in axes):
-            raise ValueError(f"in_axes: allowed 0 or None per argument ({len(args)}); got {in_axes!r}")
-        mapped = [i for i, a in enumerate(axes) if a == 0]
-        leaves = jax.tree_util.tree_leaves([args[i] for i in mapped])
-        if not leaves:
-            raise ValueError("in_axes: allowed at least one mapped argument; got none")
-        B = leaves[0].shape[0]
-        if B <= group:
-            return vf(*args)
-        S = math.ceil(B / group)
-        G = math.ceil(B / S)
-
-        def split(x):  # (B, ...) -> (S, G, ...): group s = elements s, s + S, ...
-            if S * G > B:
-                x = jnp.concatenate([x, jnp.repeat(x[-1:], S * G - B, axis=0)])
-            return x.reshape(G, S, *x.shape[1:]).swapaxes(0, 1)
-
-        def one(_, xs):
-            full = list(args)
-            for i, x in zip(mapped, xs):
-                full[i] = x
-            return None, vf(*full)
-
-        _, ys = jax.lax.scan(one, None, [jax.tree_util.tree_map(split, args[i]) for i in mapped])
-        return jax.tree_util.tree_map(lambda y: y.swapaxes(0, 1).reshape(S * G, *y.shape[2:])[:B], ys)
-
-    return run
 
 
 def _tick_tables(ep: Episodes) -> tuple[np.ndarray, np.ndarray]:

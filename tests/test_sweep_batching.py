@@ -79,7 +79,7 @@ def _grouped_case():
 
 @pytest.mark.parametrize("group", [None, 1, 2, 3, 4, 5, 11, 20])
 def test_grouped_vmap_gives_vmaps_floats_for_any_group(group):
-    """loop_mjx.grouped_vmap against jax.vmap (both jitted), for groups that divide 11 episodes, that do not (the
+    """loop.grouped_vmap against jax.vmap (both jitted), for groups that divide 11 episodes, that do not (the
     padding dropped) and that hold the batch whole, under both branches of the unmapped flag: each episode's
     outputs in its place, within an ulp. Not bit for bit: XLA's CPU code evaluates sin and cos in vector lanes
     and in a scalar tail loop, so a float may move by an ulp with the batch's width (as between two batch sizes
@@ -87,7 +87,7 @@ def test_grouped_vmap_gives_vmaps_floats_for_any_group(group):
     f, (a, b) = _grouped_case()
     for flag in (True, False):
         ref = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(a, b, flag)
-        out = jax.jit(loop_mjx.grouped_vmap(f, group, in_axes=(0, 0, None)))(a, b, flag)
+        out = jax.jit(loop.grouped_vmap(f, group, in_axes=(0, 0, None)))(a, b, flag)
         assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(ref)
         for u, v in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(ref)):
             assert u.shape == v.shape
@@ -104,7 +104,7 @@ def test_grouped_vmap_holds_one_groups_intermediates():
     x = jax.ShapeDtypeStruct((16, 256), jnp.float32)
 
     def temp(group):
-        return jax.jit(loop_mjx.grouped_vmap(f, group)).lower(x).compile().memory_analysis().temp_size_in_bytes
+        return jax.jit(loop.grouped_vmap(f, group)).lower(x).compile().memory_analysis().temp_size_in_bytes
 
     per_episode = 8 * 256 * 256 * 4
     whole, by4 = temp(None), temp(4)
@@ -116,8 +116,8 @@ def test_grouped_vmap_and_loop_config_refuse_a_bad_group():
     f, (a, b) = _grouped_case()
     for bad in (0, -2, 1.5, True):
         with pytest.raises(ValueError, match="group: allowed None or an integer >= 1"):
-            loop_mjx.grouped_vmap(f, bad)
+            loop.grouped_vmap(f, bad)
         with pytest.raises(ValueError, match="LoopConfig.controller_group: allowed None or an integer >= 1"):
             loop.LoopConfig(controller_group=bad)
     with pytest.raises(ValueError, match="in_axes: allowed 0 or None per argument"):
-        loop_mjx.grouped_vmap(f, 2, in_axes=(0, 1, None))(a, b, True)
+        loop.grouped_vmap(f, 2, in_axes=(0, 1, None))(a, b, True)
