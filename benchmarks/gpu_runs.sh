@@ -22,6 +22,7 @@
 #   precision benchmarks/matmul_precision.py: FK, spheres, TAMN and MPPI under the default matmul precision and
 #             "highest" (JAX_DEFAULT_MATMUL_PRECISION=float32 before a sweep or ab runs it in true float32)
 #   loopvar   benchmarks/closed_loop.py --full under each of LOOP_VARIANTS (benchmarks/_variants.py), 1,024 episodes
+#   groups    benchmarks/closed_loop.py --full at each BATCH:GROUP of GROUP_RUNS (the controller in groups of GROUP)
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
 #             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz; COST_TIME=REPS: and the
 #             step's run time at the episodes' start, with its commands in controller_step_out.npz;
@@ -264,6 +265,17 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       done
       collect_json "$OUT/loop_variants.json" /tmp/loop_variants/*/closed_loop.json
       grep -E '^\{|Error' "$OUT/loopvar.log" | tail -12 ;;
+    groups)  # closed_loop.py --full at each BATCH:GROUP of GROUP_RUNS (default "8192:512 1024:256 1024:none";
+      # none: the whole batch at once), one process each, one after the other, all in $OUT/loop_groups.json, rows
+      # to $OUT/groups.log as measured: the GPU peak and rate of the controller in groups (LoopConfig.controller_group)
+      rm -rf /tmp/loop_groups
+      for bg in ${GROUP_RUNS:-8192:512 1024:256 1024:none}; do
+        b=${bg%%:*} g=${bg#*:}
+        python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches "$b" \
+          $([ "$g" != none ] && echo "--controller-group $g") --out "/tmp/loop_groups/${b}_$g" >> "$OUT/groups.log" 2>&1
+        collect_json "$OUT/loop_groups.json" /tmp/loop_groups/*/closed_loop.json
+      done
+      grep -E '^\{|Error' "$OUT/groups.log" | tail -12 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
