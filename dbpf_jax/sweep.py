@@ -116,8 +116,9 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
         for c, m, t in todo:
             groups.setdefault(group(c, m), []).append((c, m, t))
         ran = 0
-        run_id = store.start_run(cfg.name, backend, device, batch, note=f"pid {os.getpid()}", settings=settings,
-                                 code=code_version())
+        cg = getattr(run_batch, "controller_group", None)  # how the episodes ran, beside the batch (not a setting)
+        note = f"pid {os.getpid()}" + ("" if cg is None else f", controller_group {cg}")
+        run_id = store.start_run(cfg.name, backend, device, batch, note=note, settings=settings, code=code_version())
         try:
             for items in groups.values():
                 for i in range(0, len(items), batch):
