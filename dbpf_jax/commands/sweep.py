@@ -27,8 +27,9 @@ def add_arguments(p):
     p.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax",
                    help="MJX back end: MJX's JAX implementation or MuJoCo Warp (needs warp-lang; CUDA GPU or CPU)")
     p.add_argument("--controller-group", type=int, default=None, metavar="G",
-                   help="MJX: run the controller step G episodes at a time (its scratch memory, most of a batch's, "
-                        "then scales with G, not the batch; LoopConfig.controller_group); default: the whole batch")
+                   help="run the controller step G episodes at a time (its scratch memory, most of a batch's, "
+                        "then scales with G, not the batch; LoopConfig.controller_group); default: the whole batch "
+                        "on MJX, loop.CPU_CONTROLLER_GROUP (2) on the C MuJoCo back end")
     p.add_argument("--max-trials", type=int, default=None,
                    help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
                         "call; the rest follow into the same database)")
