@@ -252,7 +252,7 @@ def main():
     seeds = [cfg.trial_seed(cell, a.method, i) for i in range(a.first, a.first + a.trials)]
     ref = db_outcomes(a.against, cfg, cell, a.method, a.first, a.trials) if a.against else None  # before the runs
     base = dataclasses.replace(loop.LoopConfig.quality(a.quality), mjx_impl=a.mjx_impl,  # the sweeps' groups
-                               controller_group=loop.CPU_CONTROLLER_GROUP if a.backend == "cpu" else None)
+                               controller_group=loop.default_controller_group(a.backend))
     variants = [(v, dataclasses.replace(base, agent=apply_overrides(base.agent, v))) for v in a.variant]
     backend = a.backend if a.backend == "cpu" else f"mjx-{a.mjx_impl}"
     out = dict(config=a.config, cell=cell.label(), method=a.method, trials=a.trials, first=a.first, backend=backend,

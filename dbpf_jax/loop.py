@@ -51,9 +51,7 @@ class LoopConfig:
     def __post_init__(self):
         if self.mjx_impl not in ("jax", "warp"):
             raise ValueError(f"LoopConfig.mjx_impl: allowed 'jax', 'warp'; got {self.mjx_impl!r}")
-        g = self.controller_group
-        if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 1):
-            raise ValueError(f"LoopConfig.controller_group: allowed None or an integer >= 1; got {g!r}")
+        _check_group(self.controller_group, "LoopConfig.controller_group")
 
     @staticmethod
     def quality(name: str) -> "LoopConfig":
@@ -197,6 +195,11 @@ class Episodes:
         return out
 
 
+def _check_group(group, name: str) -> None:
+    if group is not None and (isinstance(group, bool) or not isinstance(group, int) or group < 1):
+        raise ValueError(f"{name}: allowed None or an integer >= 1; got {group!r}")
+
+
 def grouped_vmap(f, group: int | None, in_axes=0):
     """`jax.vmap(f, in_axes)` that runs at most `group` elements of the batch at once: the batch (B > group) is
     cut into S = ceil(B / group) groups of ceil(B / S) and a `lax.scan` runs them one after the other, so f's
@@ -208,8 +211,7 @@ def grouped_vmap(f, group: int | None, in_axes=0):
     0 or None for each positional argument (a pytree per argument, mapped along its leading axis, or closed
     over); outputs are mapped along their leading axis. group None, or B <= group: plain vmap.
     """
-    if group is not None and (isinstance(group, bool) or not isinstance(group, int) or group < 1):
-        raise ValueError(f"group: allowed None or an integer >= 1; got {group!r}")
+    _check_group(group, "group")
     vf = jax.vmap(f, in_axes=in_axes)
     if group is None:
         return vf
@@ -344,6 +346,12 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
 CPU_CONTROLLER_GROUP = 2
 
 
+def default_controller_group(backend: str) -> int | None:
+    """LoopConfig.controller_group where none is asked for: CPU_CONTROLLER_GROUP on the C MuJoCo back end ("cpu"),
+    the whole batch (None) on MJX."""
+    return CPU_CONTROLLER_GROUP if backend == "cpu" else None
+
+
 def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None = None, quality: str = "full",
                       mjx_impl: str = "jax", controller_group: int | None = None):
     """A `sweep.BatchRunner` for `cfg`, and the back end, device name and batch size it uses (mjx_impl: MJX's
@@ -354,8 +362,8 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         backend = "mjx" if platform == "gpu" else "cpu"
     if backend not in ("mjx", "cpu"):
         raise ValueError(f"backend: allowed 'auto', 'mjx', 'cpu'; got {backend!r}")
-    if controller_group is None and backend == "cpu":
-        controller_group = CPU_CONTROLLER_GROUP
+    if controller_group is None:
+        controller_group = default_controller_group(backend)
     lc = dataclasses.replace(LoopConfig.quality(quality), mjx_impl=mjx_impl, controller_group=controller_group)
     device = f"{platform}:{jax.devices()[0].device_kind}"
     if batch is None:
