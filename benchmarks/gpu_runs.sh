@@ -23,6 +23,7 @@
 #             "highest" (JAX_DEFAULT_MATMUL_PRECISION=float32 before a sweep or ab runs it in true float32)
 #   loopvar   benchmarks/closed_loop.py --full under each of LOOP_VARIANTS (benchmarks/_variants.py), 1,024 episodes
 #   groups    benchmarks/closed_loop.py --full at each BATCH:GROUP of GROUP_RUNS (the controller in groups of GROUP)
+#   grid      Tables I-III's 3,800 DBPF trials at once from empty databases (GRID_SHARDS processes a table), timed
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
 #             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz; COST_TIME=REPS: and the
 #             step's run time at the episodes' start, with its commands in controller_step_out.npz;
@@ -276,6 +277,57 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
         collect_json "$OUT/loop_groups.json" /tmp/loop_groups/*/closed_loop.json
       done
       grep -E '^\{|Error' "$OUT/groups.log" | tail -12 ;;
+    grid)  # Tables I-III's DBPF trials (3,800: table1 500, table2's DBPF rows 900, table3 2,400) from empty
+      # databases (or those an earlier, cut call brought back, carried in .gpu/results/grid/), the three sweeps at
+      # once: GRID_SHARDS="1 2 3" processes for table1, table2, table3 (dbpf sweep --shard), so one process's scene
+      # build and compile overlap the others' episodes; PREALLOCATE=false in all. The issue's "whole grid in under
+      # 10 minutes": $OUT/grid/grid.json holds the wall time, the trials stored, the GPU's peak memory in use
+      # (nvidia-smi, every second) and each run's row; GRID_LIMIT (default 550 s) stops the sweeps (SIGTERM) so the
+      # call ends with what the stored batches hold; the logs go to $OUT/grid/grid.log
+      mkdir -p "$OUT/grid" && : > "$OUT/grid/grid.log"
+      read -r s1 s2 s3 <<< "${GRID_SHARDS:-1 2 3}"
+      ( while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits; sleep 1; done ) \
+        > /tmp/grid_mem.txt 2>/dev/null &
+      sampler=$!
+      t0=$(date +%s.%N)
+      {
+        PREALLOCATE=false SHARDS=$s1 sweep table1 grid/table1 ${SWEEP_ARGS:-} &
+        PREALLOCATE=false SHARDS=$s2 sweep "${TABLE2_CONFIG:-table2}" grid/table2 --methods dbpf ${SWEEP_ARGS:-} &
+        PREALLOCATE=false SHARDS=$s3 sweep table3 grid/table3 ${SWEEP_ARGS:-} &
+        wait
+      } >> "$OUT/grid/grid.log" 2>&1 &
+      runner=$!
+      # (its sleep killed with it: a sleep left holding the call's stdout would keep the call open to its end)
+      ( trap 'kill $s; exit' TERM; sleep "${GRID_LIMIT:-550}" & s=$!; wait $s; pkill -TERM -f "dbpf_jax.cli sweep" ) \
+        > /dev/null 2>&1 &
+      watchdog=$!
+      wait $runner
+      t1=$(date +%s.%N)
+      kill $watchdog $sampler 2>/dev/null
+      rm -f "$OUT"/grid/*.png "$OUT"/grid/*.md  # `dbpf report` remakes them from the databases (8 files a call)
+      python3 - "$OUT/grid" "$t0" "$t1" /tmp/grid_mem.txt "${GRID_SHARDS:-1 2 3}" "${SWEEP_ARGS:-}" <<'PY'
+import json, sqlite3, sys
+d, t0, t1, mem, shards, args = sys.argv[1:]
+used = [float(x) for x in open(mem).read().split() if x.replace(".", "").isdigit()]
+out = dict(wall_s=float(t1) - float(t0), shards=shards, sweep_args=args, peak_gpu_used_mb=max(used, default=None),
+           gpu_used_samples=len(used), tables={})
+for t in ("table1", "table2", "table3"):
+    try:
+        con = sqlite3.connect(f"{d}/{t}.sqlite")
+        n = con.execute("SELECT COUNT(*), SUM(success) FROM trials").fetchone()
+        runs = [dict(zip(("started_at", "finished_at", "wall_s", "trials_run", "backend", "device", "batch",
+                          "peak_memory_mb", "note"), r)) for r in con.execute(
+            "SELECT started_at, finished_at, wall_s, trials_run, backend, device, batch, peak_memory_mb, note "
+            "FROM runs")]
+        out["tables"][t] = dict(trials=n[0], successes=n[1], runs=runs)
+    except sqlite3.Error as e:
+        out["tables"][t] = dict(error=str(e))
+out["trials"] = sum(v.get("trials", 0) or 0 for v in out["tables"].values())
+json.dump(out, open(f"{d}/grid.json", "w"), indent=1)
+print(json.dumps({k: v for k, v in out.items() if k != "tables"}),
+      {t: v.get("trials") for t, v in out["tables"].items()})
+PY
+      grep -E 'Error|Traceback|MJX batch' "$OUT/grid/grid.log" | tail -20 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
