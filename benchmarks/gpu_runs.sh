@@ -269,11 +269,13 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
     groups)  # closed_loop.py --full at each BATCH:GROUP of GROUP_RUNS (default "8192:512 1024:256 1024:none";
       # none: the whole batch at once), one process each, one after the other, all in $OUT/loop_groups.json, rows
       # to $OUT/groups.log as measured: the GPU peak and rate of the controller in groups (LoopConfig.controller_group);
-      # GROUP_CHUNKS=N times N chunks of 50 ticks after the compiling one (closed_loop.py --chunks; default 4)
+      # GROUP_CHUNKS=N times N chunks after the compiling one (closed_loop.py --chunks; default 4), GROUP_CHUNK_TICKS
+      # their ticks (--chunk-ticks; default 50): the peak needs one chunk, so with little device time left 1 and 10
       rm -rf /tmp/loop_groups
       for bg in ${GROUP_RUNS:-8192:512 1024:256 1024:none}; do
         b=${bg%%:*} g=${bg#*:}
         python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches "$b" ${GROUP_CHUNKS:+--chunks $GROUP_CHUNKS} \
+          ${GROUP_CHUNK_TICKS:+--chunk-ticks $GROUP_CHUNK_TICKS} \
           $([ "$g" != none ] && echo "--controller-group $g") --out "/tmp/loop_groups/${b}_$g" >> "$OUT/groups.log" 2>&1
         collect_json "$OUT/loop_groups.json" /tmp/loop_groups/*/closed_loop.json
       done
