@@ -89,6 +89,9 @@
 # (--chunks 2) 308 s.
 # On a fresh H100, 2026-12-23 22:05: the install and six `cost` variants (COST_HLO=1 COST_TIME=20, compiles 14-32 s)
 # 226 s of wall; one more variant on the warm machine 27 s.
+# On 2026-12-24 03:37 a fresh H200 ran the install (177 s of device time with its start) and the part's copy, and
+# was taken back during call 3 (209 s charged, nothing returned): with under ~450 s left a fresh machine's three
+# calls and one Warp stage may not fit; a stage without Warp (MJX_IMPL=jax) runs in the install call.
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
