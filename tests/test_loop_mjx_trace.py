@@ -30,11 +30,10 @@ init, chunk = loop_mjx._fns(ep, False)
 abl, dyn = loop_mjx.episode_args(ep, methods, cells, B_pad)
 state = jax.eval_shape(init, keys, dyn)
 scalar = jax.ShapeDtypeStruct((), jnp.int32)
-out, _ = jax.eval_shape(chunk, (scalar, scalar, state), abl, dyn)
-same = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: a.shape == b.shape and a.dtype == b.dtype,
-                                                     out[2], state))
 sh = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), t)
-lowered = chunk.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))
+lowered = chunk.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trace: its out_info, its text
+same = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: a.shape == b.shape and a.dtype == b.dtype,
+                                                     lowered.out_info[0][2], state))
 text = lowered.as_text()
 # the controller two episodes at a time (LoopConfig.controller_group): the same state out, over the same mesh
 ep2 = loop.Episodes(cell, "mjx", dataclasses.replace(lc, controller_group=2))
