@@ -291,7 +291,8 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       # (nvidia-smi, every second) and each run's row; GRID_LIMIT (default 550 s) stops the sweeps (SIGTERM) so the
       # call ends with what the stored batches hold; the logs go to $OUT/grid/grid.log
       mkdir -p "$OUT/grid" && : > "$OUT/grid/grid.log"
-      read -r s1 s2 s3 <<< "${GRID_SHARDS:-1 2 3}"
+      shards=${GRID_SHARDS:-1 2 3}
+      read -r s1 s2 s3 <<< "$shards"
       ( while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits; sleep 1; done ) \
         > /tmp/grid_mem.txt 2>/dev/null &
       sampler=$!
@@ -311,27 +312,22 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       t1=$(date +%s.%N)
       kill $watchdog $sampler 2>/dev/null
       rm -f "$OUT"/grid/*.png "$OUT"/grid/*.md  # `dbpf report` remakes them from the databases (8 files a call)
-      python3 - "$OUT/grid" "$t0" "$t1" /tmp/grid_mem.txt "${GRID_SHARDS:-1 2 3}" "${SWEEP_ARGS:-}" <<'PY'
-import json, sqlite3, sys
+      python3 - "$OUT/grid" "$t0" "$t1" /tmp/grid_mem.txt "$shards" "${SWEEP_ARGS:-}" <<'PY'
+import json, sys
+from dbpf_jax.results import ResultStore
 d, t0, t1, mem, shards, args = sys.argv[1:]
 used = [float(x) for x in open(mem).read().split() if x.replace(".", "").isdigit()]
 out = dict(wall_s=float(t1) - float(t0), shards=shards, sweep_args=args, peak_gpu_used_mb=max(used, default=None),
            gpu_used_samples=len(used), tables={})
 for t in ("table1", "table2", "table3"):
-    try:
-        con = sqlite3.connect(f"{d}/{t}.sqlite")
-        n = con.execute("SELECT COUNT(*), SUM(success) FROM trials").fetchone()
-        runs = [dict(zip(("started_at", "finished_at", "wall_s", "trials_run", "backend", "device", "batch",
-                          "peak_memory_mb", "note"), r)) for r in con.execute(
-            "SELECT started_at, finished_at, wall_s, trials_run, backend, device, batch, peak_memory_mb, note "
-            "FROM runs")]
-        out["tables"][t] = dict(trials=n[0], successes=n[1], runs=runs)
-    except sqlite3.Error as e:
-        out["tables"][t] = dict(error=str(e))
-out["trials"] = sum(v.get("trials", 0) or 0 for v in out["tables"].values())
+    with ResultStore(f"{d}/{t}.sqlite") as store:
+        rows = store.rows()
+        runs = [{k: v for k, v in r.items() if k != "settings"} for r in store.runs()]
+    out["tables"][t] = dict(trials=len(rows), successes=sum(bool(r["success"]) for r in rows), runs=runs)
+out["trials"] = sum(v["trials"] for v in out["tables"].values())
 json.dump(out, open(f"{d}/grid.json", "w"), indent=1)
 print(json.dumps({k: v for k, v in out.items() if k != "tables"}),
-      {t: v.get("trials") for t, v in out["tables"].items()})
+      {t: v["trials"] for t, v in out["tables"].items()})
 PY
       grep -E 'Error|Traceback|MJX batch' "$OUT/grid/grid.log" | tail -20 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs

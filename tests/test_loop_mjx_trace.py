@@ -32,15 +32,15 @@ state = jax.eval_shape(init, keys, dyn)
 scalar = jax.ShapeDtypeStruct((), jnp.int32)
 sh = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), t)
 lowered = chunk.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trace: its out_info, its text
-same = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: a.shape == b.shape and a.dtype == b.dtype,
-                                                     lowered.out_info[0][2], state))
+same_as_state = lambda out: jax.tree_util.tree_all(jax.tree_util.tree_map(
+    lambda a, b: a.shape == b.shape and a.dtype == b.dtype, out, state))
+same = same_as_state(lowered.out_info[0][2])
 text = lowered.as_text()
 # the controller two episodes at a time (LoopConfig.controller_group): the same state out, over the same mesh
 ep2 = loop.Episodes(cell, "mjx", dataclasses.replace(lc, controller_group=2))
 _, chunk2 = loop_mjx._fns(ep2, False)
 lowered2 = chunk2.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trace: its out_info, its text
-same2 = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: a.shape == b.shape and a.dtype == b.dtype,
-                                                      lowered2.out_info[0][2], state))
+same2 = same_as_state(lowered2.out_info[0][2])
 text2 = lowered2.as_text()
 print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same), same2=bool(same2),
                       whiles=text.count("stablehlo.while"), whiles2=text2.count("stablehlo.while"),
