@@ -147,6 +147,21 @@ fi
 export PYTHONPATH=/tmp/site:$PWD DBPF_PANDA_DESCRIPTION=$PWD/.gpu/panda_description DBPF_JAX_CACHE=/tmp/jax_cache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
 
+bundle_out() {  # the tool returns at most 8 files a call (16 MiB each, no deeper than $OUT/a/b/file): where more
+  # are under $OUT, all but device.txt go into one gzipped tarball, in 15 MiB parts ($OUT/bundle.tgz.part-NN; here:
+  # `cat bundle.tgz.part-* | tar -xz`). On 2026-12-24 a call running grid, groups and profile wrote 11 files and the
+  # grid's three databases did not come back. Runs on exit, also when the call's time limit stops it (SIGTERM).
+  local n
+  n=$(find "$OUT" -type f | wc -l)
+  [ "$n" -le 8 ] && return
+  tar -C "$OUT" --exclude=./device.txt -czf /tmp/out_bundle.tgz . || return
+  find "$OUT" -mindepth 1 -maxdepth 1 ! -name device.txt -exec rm -rf {} +
+  split -b 15M -d /tmp/out_bundle.tgz "$OUT/bundle.tgz.part-" && rm -f /tmp/out_bundle.tgz
+  echo "$n files under \$OUT: bundled into $(ls "$OUT" | grep -c '^bundle') part(s) of bundle.tgz" >&2
+}
+trap bundle_out EXIT
+trap 'exit 143' TERM INT
+
 collect_json() {  # OUT_FILE JSON...: the JSON files as one list (a call returns at most 8 files)
   local out=$1; shift
   python3 -c 'import json, sys; json.dump([json.load(open(f)) for f in sys.argv[2:]], open(sys.argv[1], "w"), indent=1)' \
@@ -289,18 +304,24 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       # build and compile overlap the others' episodes; PREALLOCATE=false in all. The issue's "whole grid in under
       # 10 minutes": $OUT/grid/grid.json holds the wall time, the trials stored, the GPU's peak memory in use
       # (nvidia-smi, every second) and each run's row; GRID_LIMIT (default 550 s) stops the sweeps (SIGTERM) so the
-      # call ends with what the stored batches hold; the logs go to $OUT/grid/grid.log
+      # call ends with what the stored batches hold; the logs go to $OUT/grid/grid.log. GRID_GROUP (default 128;
+      # "none": the whole batch) runs each process's controller that many episodes at a time: on 2026-12-24 an
+      # H200's ten processes "1 3 6" without it filled the card (142 GB; 6.6-11.0 GB a process) and two of them
+      # died out of memory at 254 s; at 1,024 episodes groups of 256 took the loop's peak from 22.6 to 5.8 GB for
+      # 6.6 % of its rate
       mkdir -p "$OUT/grid" && : > "$OUT/grid/grid.log"
       shards=${GRID_SHARDS:-1 2 3}
       read -r s1 s2 s3 <<< "$shards"
+      group=${GRID_GROUP:-128}
+      [ "$group" = none ] && group="" || group="--controller-group $group"
       ( while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits; sleep 1; done ) \
         > /tmp/grid_mem.txt 2>/dev/null &
       sampler=$!
       t0=$(date +%s.%N)
       {
-        PREALLOCATE=false SHARDS=$s1 sweep table1 grid/table1 ${SWEEP_ARGS:-} &
-        PREALLOCATE=false SHARDS=$s2 sweep "${TABLE2_CONFIG:-table2}" grid/table2 --methods dbpf ${SWEEP_ARGS:-} &
-        PREALLOCATE=false SHARDS=$s3 sweep table3 grid/table3 ${SWEEP_ARGS:-} &
+        PREALLOCATE=false SHARDS=$s1 sweep table1 grid/table1 $group ${SWEEP_ARGS:-} &
+        PREALLOCATE=false SHARDS=$s2 sweep "${TABLE2_CONFIG:-table2}" grid/table2 --methods dbpf $group ${SWEEP_ARGS:-} &
+        PREALLOCATE=false SHARDS=$s3 sweep table3 grid/table3 $group ${SWEEP_ARGS:-} &
         wait
       } >> "$OUT/grid/grid.log" 2>&1 &
       runner=$!
@@ -312,7 +333,7 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       t1=$(date +%s.%N)
       kill $watchdog $sampler 2>/dev/null
       rm -f "$OUT"/grid/*.png "$OUT"/grid/*.md  # `dbpf report` remakes them from the databases (8 files a call)
-      python3 - "$OUT/grid" "$t0" "$t1" /tmp/grid_mem.txt "$shards" "${SWEEP_ARGS:-}" <<'PY'
+      python3 - "$OUT/grid" "$t0" "$t1" /tmp/grid_mem.txt "$shards" "$group ${SWEEP_ARGS:-}" <<'PY'
 import json, sys
 from dbpf_jax.results import ResultStore
 d, t0, t1, mem, shards, args = sys.argv[1:]

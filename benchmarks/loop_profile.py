@@ -40,6 +40,19 @@ from dbpf_jax.loop_mjx import _kinematics, wrist_depth  # noqa: E402
 TRACED = ("env step (5 physics steps)", "controller, no depth frame", "controller, depth frame (perception + TAMN)")
 
 
+def planned_memory(f, *args) -> dict:
+    """XLA's memory plan of the jitted part at these arguments (MB): its temporaries, and arguments + outputs +
+    temporaries. Within the loop's one program the parts' temporaries do not add up (each op's are freed when it
+    ends): the chunk's peak is about the carried state plus the largest part's temporaries, so these say which part
+    sets the batch a card can hold. {} where XLA gives no analysis."""
+    m = f.lower(*args).compile().memory_analysis()
+    if m is None:
+        return {}
+    mb = 2.0**-20
+    return dict(xla_temp_mb=m.temp_size_in_bytes * mb,
+                xla_total_mb=(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes) * mb)
+
+
 def profile(ep: loop.Episodes, B: int, reps: int, trace: bool = False) -> dict:
     p, cfg = ep.env.params, ep.cfg.agent
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(B)])
@@ -82,7 +95,7 @@ def profile(ep: loop.Episodes, B: int, reps: int, trace: bool = False) -> dict:
     for name, (f, args, rate) in parts.items():
         c, med, best = timed(f, *args, reps=reps)
         rows.append(dict(part=name, compile_s=c, median_ms=1e3 * med, min_ms=1e3 * best, per_tick_weight=rate,
-                         per_tick_ms=1e3 * med * rate))
+                         per_tick_ms=1e3 * med * rate, **planned_memory(f, *args)))
         print(json.dumps(rows[-1]), flush=True)
     total = sum(r["per_tick_ms"] for r in rows)
     for r in rows:
@@ -91,7 +104,7 @@ def profile(ep: loop.Episodes, B: int, reps: int, trace: bool = False) -> dict:
     # links' mesh points (sim.robot_env_distances), the part of the env step that is not physics
     c, med, best = timed(contact, es, reps=reps)
     rows.append(dict(part="robot-env contact check (inside env step)", within="env step (5 physics steps)",
-                     compile_s=c, median_ms=1e3 * med, min_ms=1e3 * best))
+                     compile_s=c, median_ms=1e3 * med, min_ms=1e3 * best, **planned_memory(contact, es)))
     print(json.dumps(rows[-1]), flush=True)
     traces = {}
     for name in TRACED if trace else ():

@@ -224,9 +224,19 @@ def _vec_mat(v: jax.Array, M: jax.Array) -> jax.Array:
 
 
 def box_sdf(p: jax.Array, c: jax.Array, R: jax.Array, h: jax.Array) -> jax.Array:
-    """Signed distance of points p (..., 3) to a box (centre c (3,), rotation R (3, 3), half sizes h (3,))."""
-    q = jnp.abs(_vec_mat(p - c, R)) - h
-    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+    """Signed distance of points p (..., 3) to a box (centre c (3,), rotation R (3, 3), half sizes h (3,)).
+
+    Written per coordinate (`_sdf_from_q`), with no reduction over the last axis of 3: every op is elementwise
+    over the points, so a reduction over them can fuse the whole SDF into itself."""
+    d = p - c
+    return _sdf_from_q([jnp.abs(d[..., 0] * R[0, i] + d[..., 1] * R[1, i] + d[..., 2] * R[2, i]) - h[i]
+                        for i in range(3)])
+
+
+def _sdf_from_q(q):
+    """Box SDF from the three coordinates q_i = |p_i| - h_i of points in the box's frame (elementwise)."""
+    o = [jnp.maximum(x, 0.0) for x in q]
+    return jnp.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]) + jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
 
 
 def cup_contact(p: Params, geom_xpos: jax.Array, geom_xmat: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -323,12 +333,27 @@ def robot_env_distances(p: Params, geom_xpos, geom_xmat) -> jax.Array:
     b = geom_xpos[tg] + axis * half_len[:, None]
     d_tool = capsule_box_distance(a, b, size[:, 0], c, R, h)
     # each link's points by a static slice: no per-point gather of the link's pose, and no segment_min, which
-    # lowers to a scatter-min (here ~3,900 updates into each link-box pair)
+    # lowers to a scatter-min (here ~3,900 updates into each link-box pair). The points go straight from the link's
+    # frame (constants) into each box's, q = L (M^T R) + (t - c) R per coordinate, and are reduced to the link's
+    # minimum in the same expression: no per-point array has two consumers, so XLA fuses the whole SDF into the
+    # reduction and writes nothing per point. Before (2026-12-24): the (P, B, 3) offsets and the (P, B) distances
+    # of all P = 27,579 points (full preset), 3.4 MB of scratch an episode on the CPU (27 GB at 8,192 episodes);
+    # the check over 16 episodes 176 -> 7.1 ms on the CPU, distances within 1.2e-7 m
     spans = list(zip((0, *p.link_ends[:-1]), p.link_ends))
-    x = jnp.concatenate([_vec_mat(p.link_pts[lo:hi], geom_xmat[g].T) + geom_xpos[g]
-                         for g, (lo, hi) in zip(rg[:7], spans)])
-    d_pts = jax.vmap(lambda c, R, h: box_sdf(x, c, R, h), out_axes=1)(c, R, h)  # (P, B)
-    d_links = jnp.stack([d_pts[lo:hi].min(axis=0) for lo, hi in spans])
+
+    def link_min(g, lo, hi):  # (B,) smallest distance of link g's points to each box
+        L = p.link_pts[lo:hi]  # (Pg, 3) in the link's frame: constants
+        M, t = geom_xmat[g], geom_xpos[g]
+
+        def one(c, R, h):  # the points straight into the box's frame: q = L (M^T R) + (t - c) R, per coordinate
+            A = M[0][:, None] * R[0] + M[1][:, None] * R[1] + M[2][:, None] * R[2]  # M^T R, no K = 3 matmul
+            b = _vec_mat(t - c, R)
+            q = [jnp.abs(L[:, 0] * A[0, i] + L[:, 1] * A[1, i] + L[:, 2] * A[2, i] + b[i]) - h[i] for i in range(3)]
+            return _sdf_from_q(q).min()
+
+        return jax.vmap(one)(c, R, h)
+
+    d_links = jnp.stack([link_min(g, lo, hi) for g, (lo, hi) in zip(rg[:7], spans)])
     return jnp.concatenate([d_links, d_tool])
 
 

@@ -101,6 +101,14 @@ def test_robot_env_distances_match_c_mujoco_on_the_link_meshes():
     assert np.all(got_all[sep] >= ref_all[sep] - 1e-4) and np.all(got_all[sep] <= ref_all[sep] + 3e-3)
     # a contact is reported as one, and a clearance as one
     assert np.all(got_all[ref_all < -3e-3] < 0) and np.all(got_all[ref_all > 3e-3] > 0)
+    # the check writes nothing per point: XLA's scratch for 4 episodes is under one float per point per episode
+    # (the points' (P, B) distances alone were 8 a point, their (P, B, 3) offsets 24), and lowered for CUDA it
+    # has no K = 3 matmul
+    gx = jnp.asarray(np.repeat(d.geom_xpos[None], 4, axis=0), jnp.float32)
+    gm = jnp.asarray(np.repeat(d.geom_xmat.reshape(1, -1, 3, 3), 4, axis=0), jnp.float32)
+    vf = jax.jit(jax.vmap(lambda gx, gm: sim.robot_env_distances(p, gx, gm)))
+    assert vf.lower(gx, gm).compile().memory_analysis().temp_size_in_bytes < 4 * 4 * p.link_pts.shape[0]
+    assert "dot_general" not in vf.trace(gx, gm).lower(lowering_platforms=("cuda",)).as_text()
 
 
 def test_cup_contact_matches_c_mujoco_contacts():
