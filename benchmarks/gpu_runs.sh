@@ -92,6 +92,11 @@
 # On 2026-12-24 03:37 a fresh H200 ran the install (177 s of device time with its start) and the part's copy, and
 # was taken back during call 3 (209 s charged, nothing returned): with under ~450 s left a fresh machine's three
 # calls and one Warp stage may not fit; a stage without Warp (MJX_IMPL=jax) runs in the install call.
+# On 2026-12-24 06:28 a fresh H200 took the install call in 3.1 s and the part's copy in 0.3 s, and Warp's kernels
+# compiled for ~190 s inside call 3's first process (53 s the collision kernel alone); the cache stage then made
+# .warpcache/warp_cache.tar.xz (15.2 MB), which does not fit beside call 1's or call 2's carry (65.3 MB with the
+# 14.1 MB tree): carry it in a call of its own, [".warpcache", ".gpu"] with `bash benchmarks/gpu_runs.sh` (it only
+# unpacks), between calls 2 and 3.
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -61,11 +62,23 @@ def _fixed_cameras(mx, d):
     return d.replace(cam_xpos=pos, cam_xmat=(xmat @ R_cam).reshape(d.cam_xmat.shape))
 
 
+class _GeomPoses(NamedTuple):
+    """What `mjx.ray` reads of the data (geom_xpos (G, 3), geom_xmat (G, 3, 3)): the ray cast's per-episode input,
+    so it can run in groups without gathering the whole physics state into each."""
+    geom_xpos: jax.Array
+    geom_xmat: jax.Array
+
+
+def _wrist_view(mx, data, wrist_cam: int) -> tuple[_GeomPoses, jax.Array]:
+    """The geom poses and the wrist camera's (4, 4) optical frame of MJX data, kinematics brought up to qpos."""
+    d = _kinematics(mx, data)
+    return _GeomPoses(d.geom_xpos, d.geom_xmat), _camera_pose(d.cam_xpos[wrist_cam], d.cam_xmat[wrist_cam])
+
+
 def wrist_depth(mx, data, wrist_cam: int, flange_body: int, intr) -> jax.Array:
     """Clean wrist depth image (H, W) of MJX data as the loop renders it (kinematics brought up to qpos first)."""
-    d = _kinematics(mx, data)
-    T_world_camera = _camera_pose(d.cam_xpos[wrist_cam], d.cam_xmat[wrist_cam])
-    return sensors.depth_image_mjx(mx, d, T_world_camera, intr, bodyexclude=flange_body)
+    poses, T_world_camera = _wrist_view(mx, data, wrist_cam)
+    return sensors.depth_image_mjx(mx, poses, T_world_camera, intr, bodyexclude=flange_body)
 
 
 def _tick_tables(ep: Episodes) -> tuple[np.ndarray, np.ndarray]:
@@ -100,8 +113,9 @@ def _make_fns(ep: Episodes, record: bool):
         return dict(env=es, agent=ep.init(jnp.asarray(q, jnp.float32), k_ctrl), marker_state=sensors.marker_init(),
                     marker=jnp.zeros(3, jnp.float32), k_sens=k_sens, mode_max=jnp.asarray(0, jnp.int32))
 
-    def sense(k, c, dyn):
-        """One episode's observation at tick k (() int32, the batch's shared tick index), and its marker filter."""
+    def sense(k, c, dyn, depth):
+        """One episode's observation at tick k (() int32, the batch's shared tick index) with its depth frame
+        (H, W), and its marker filter."""
         p = with_dyn(dyn)
         es = c["env"]
         obs = sim.observe(p, es)
@@ -120,14 +134,6 @@ def _make_fns(ep: Episodes, record: bool):
             return c["marker_state"], c["marker"], jnp.asarray(False)
 
         ms, marker, has_marker = jax.lax.cond(due_table[k], marker_frame, no_marker_frame, None)
-        depth_tick = k % cfg.depth_every == 0
-
-        def depth_frame(_):
-            clean = wrist_depth(p.mx, es.data, wrist_cam, flange_body, intr)
-            return sensors.add_depth_noise(clean, jax.random.fold_in(c["k_sens"], DEPTH_KEY_OFFSET + k), intr)
-
-        # Off depth ticks the controller does not read the image (its perception branch is skipped).
-        depth = jax.lax.cond(depth_tick, depth_frame, lambda _: jnp.zeros((H, W), jnp.float32), None)  # (H, W)
         o = agent.DBPFObs(t=t, q=jnp.asarray(obs["q"], jnp.float32), qd=jnp.asarray(obs["qd"], jnp.float32),
                           force=jnp.asarray(obs["contact_force"], jnp.float32), attached=obs["attached"] >= 0,
                           depth=depth, marker=marker, has_marker=has_marker)
@@ -141,13 +147,31 @@ def _make_fns(ep: Episodes, record: bool):
                    mode_max=jnp.maximum(c["mode_max"], cmd.mode.astype(jnp.int32)))
         return new, (cmd.mode, es.data.qpos[np.array(p.ids["arm_qpos"])], cmd.T_target, cmd.q)
 
-    # per episode: state, ablation switches, (motion, speed); the controller in groups of ep.cfg.controller_group
-    # episodes (its scratch memory is most of the tick's), the sensors and the physics on the whole batch at once
+    def view(c):  # one episode's geom poses and wrist camera frame
+        return _wrist_view(p0.mx, c["env"].data, wrist_cam)
+
+    def noisy_depth(poses, T_world_camera, k_sens, k):  # one episode's depth frame (H, W)
+        clean = sensors.depth_image_mjx(p0.mx, poses, T_world_camera, intr, bodyexclude=flange_body)
+        return sensors.add_depth_noise(clean, jax.random.fold_in(k_sens, DEPTH_KEY_OFFSET + k), intr)
+
+    # per episode: state, ablation switches, (motion, speed). The controller and the depth frame's ray cast run in
+    # groups of ep.cfg.controller_group episodes (their scratch memory is most of the tick's: the ray cast's is a
+    # distance per pixel per geom), the kinematics, the marker and the physics on the whole batch at once
     v_step = grouped_vmap(ep.step, ep.cfg.controller_group, in_axes=(0, 0, 0, None))
+    v_depth = grouped_vmap(noisy_depth, ep.cfg.controller_group, in_axes=(0, 0, 0, None))
 
     def v_tick(k, c, abl, dyn):
-        o, ms = jax.vmap(sense, in_axes=(None, 0, 0))(k, c, dyn)
-        astate, cmd = v_step(c["agent"], o, abl, k % cfg.depth_every == 0)
+        depth_tick = k % cfg.depth_every == 0  # shared by the batch: a real branch
+
+        def depth_frames(c):
+            poses, T = jax.vmap(view)(c)
+            return v_depth(poses, T, c["k_sens"], k)
+
+        # Off depth ticks the controller does not read the image (its perception branch is skipped).
+        B = c["k_sens"].shape[0]
+        depth = jax.lax.cond(depth_tick, depth_frames, lambda c: jnp.zeros((B, H, W), jnp.float32), c)
+        o, ms = jax.vmap(sense, in_axes=(None, 0, 0, 0))(k, c, dyn, depth)
+        astate, cmd = v_step(c["agent"], o, abl, depth_tick)
         return jax.vmap(act)(c, dyn, astate, cmd, ms, o.marker)
 
     def all_done(c):
