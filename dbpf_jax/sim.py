@@ -236,7 +236,8 @@ def box_sdf(p: jax.Array, c: jax.Array, R: jax.Array, h: jax.Array) -> jax.Array
 def _sdf_from_q(q):
     """Box SDF from the three coordinates q_i = |p_i| - h_i of points in the box's frame (elementwise)."""
     o = [jnp.maximum(x, 0.0) for x in q]
-    return jnp.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]) + jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
+    inside = jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
+    return jnp.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]) + inside
 
 
 def cup_contact(p: Params, geom_xpos: jax.Array, geom_xmat: jax.Array) -> tuple[jax.Array, jax.Array]:
