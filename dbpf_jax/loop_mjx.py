@@ -151,8 +151,8 @@ def _make_fns(ep: Episodes, record: bool):
         return _wrist_view(p0.mx, c["env"].data, wrist_cam)
 
     def noisy_depth(poses, T_world_camera, k_sens, k):  # one episode's depth frame (H, W)
-        clean = sensors.depth_image_mjx(p0.mx, poses, T_world_camera, intr, bodyexclude=flange_body)
-        return sensors.add_depth_noise(clean, jax.random.fold_in(k_sens, DEPTH_KEY_OFFSET + k), intr)
+        return sensors.wrist_depth(p0.mx, poses, T_world_camera, jax.random.fold_in(k_sens, DEPTH_KEY_OFFSET + k),
+                                   intr, bodyexclude=flange_body)
 
     # per episode: state, ablation switches, (motion, speed). The controller and the depth frame's ray cast run in
     # groups of ep.cfg.controller_group episodes (their scratch memory is most of the tick's: the ray cast's is a

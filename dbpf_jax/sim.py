@@ -224,18 +224,19 @@ def _vec_mat(v: jax.Array, M: jax.Array) -> jax.Array:
 
 
 def box_sdf(p: jax.Array, c: jax.Array, R: jax.Array, h: jax.Array) -> jax.Array:
-    """Signed distance of points p (..., 3) to a box (centre c (3,), rotation R (3, 3), half sizes h (3,)).
-
-    Written per coordinate (`_sdf_from_q`), with no reduction over the last axis of 3: every op is elementwise
-    over the points, so a reduction over them can fuse the whole SDF into itself."""
-    d = p - c
-    return _sdf_from_q([jnp.abs(d[..., 0] * R[0, i] + d[..., 1] * R[1, i] + d[..., 2] * R[2, i]) - h[i]
-                        for i in range(3)])
+    """Signed distance of points p (..., 3) to a box (centre c (3,), rotation R (3, 3), half sizes h (3,))."""
+    return _sdf_in_frame(p - c, R, h)
 
 
-def _sdf_from_q(q):
-    """Box SDF from the three coordinates q_i = |p_i| - h_i of points in the box's frame (elementwise)."""
-    o = [jnp.maximum(x, 0.0) for x in q]
+def _sdf_in_frame(x: jax.Array, A: jax.Array, h: jax.Array, b: jax.Array | None = None) -> jax.Array:
+    """Box SDF (half sizes h (3,)) of points x (..., 3) taken into the box's frame as x A (+ b), written per
+    coordinate with no reduction over the last axis of 3: every op is elementwise over the points, so a reduction
+    over them fuses the whole SDF into itself."""
+    q = []
+    for i in range(3):
+        y = x[..., 0] * A[0, i] + x[..., 1] * A[1, i] + x[..., 2] * A[2, i]
+        q.append(jnp.abs(y if b is None else y + b[i]) - h[i])
+    o = [jnp.maximum(v, 0.0) for v in q]
     inside = jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
     return jnp.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]) + inside
 
@@ -346,11 +347,9 @@ def robot_env_distances(p: Params, geom_xpos, geom_xmat) -> jax.Array:
         L = p.link_pts[lo:hi]  # (Pg, 3) in the link's frame: constants
         M, t = geom_xmat[g], geom_xpos[g]
 
-        def one(c, R, h):  # the points straight into the box's frame: q = L (M^T R) + (t - c) R, per coordinate
+        def one(c, R, h):  # the points straight into the box's frame: L (M^T R) + (t - c) R
             A = M[0][:, None] * R[0] + M[1][:, None] * R[1] + M[2][:, None] * R[2]  # M^T R, no K = 3 matmul
-            b = _vec_mat(t - c, R)
-            q = [jnp.abs(L[:, 0] * A[0, i] + L[:, 1] * A[1, i] + L[:, 2] * A[2, i] + b[i]) - h[i] for i in range(3)]
-            return _sdf_from_q(q).min()
+            return _sdf_in_frame(L, A, h, _vec_mat(t - c, R)).min()
 
         return jax.vmap(one)(c, R, h)
 
