@@ -200,7 +200,7 @@ def _check_group(group, name: str) -> None:
         raise ValueError(f"{name}: allowed None or an integer >= 1; got {group!r}")
 
 
-def grouped_vmap(f, group: int | None, in_axes=0):
+def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
     """`jax.vmap(f, in_axes)` that runs at most `group` elements of the batch at once: the batch (B > group) is
     cut into S = ceil(B / group) groups of ceil(B / S) and a `lax.scan` runs them one after the other, so f's
     intermediates live for one group at a time (XLA's scratch memory scales with the group, not the batch).
@@ -210,13 +210,20 @@ def grouped_vmap(f, group: int | None, in_axes=0):
     is no whole number of groups is padded with copies of its last element, and the padding dropped. in_axes:
     0 or None for each positional argument (a pytree per argument, mapped along its leading axis, or closed
     over); outputs are mapped along their leading axis. group None, or B <= group: plain vmap.
+
+    live=True: the function takes a (B,) bool mask first, `run(live, *args)`, and runs only the groups that hold
+    a live element, the live elements gathered into the first ceil(L / G) groups (in batch order) and the rest
+    skipped by a `lax.cond`; an element that is not live gets f's outputs where its group ran and zeros where it
+    was skipped, so the caller keeps its own value for it (`jnp.where(live, out, old)`). Each live element's
+    outputs are f's on its own arguments whichever group it lands in. The gather is global: on a batch sharded
+    over several devices XLA moves the gathered elements between them.
     """
     _check_group(group, "group")
     vf = jax.vmap(f, in_axes=in_axes)
-    if group is None:
+    if group is None and not live:
         return vf
 
-    def run(*args):
+    def parse(args):
         axes = (in_axes,) * len(args) if not isinstance(in_axes, (tuple, list)) else tuple(in_axes)
         if len(axes) != len(args) or any(a not in (0, None) for a in axes):
             raise ValueError(f"in_axes: allowed 0 or None per argument ({len(args)}); got {in_axes!r}")
@@ -224,7 +231,16 @@ def grouped_vmap(f, group: int | None, in_axes=0):
         leaves = jax.tree_util.tree_leaves([args[i] for i in mapped])
         if not leaves:
             raise ValueError("in_axes: allowed at least one mapped argument; got none")
-        B = leaves[0].shape[0]
+        return mapped, leaves[0].shape[0]
+
+    def with_mapped(args, mapped, xs):
+        full = list(args)
+        for i, x in zip(mapped, xs):
+            full[i] = x
+        return full
+
+    def run(*args):
+        mapped, B = parse(args)
         if B <= group:
             return vf(*args)
         S = math.ceil(B / group)
@@ -236,15 +252,43 @@ def grouped_vmap(f, group: int | None, in_axes=0):
             return x.reshape(G, S, *x.shape[1:]).swapaxes(0, 1)
 
         def one(_, xs):
-            full = list(args)
-            for i, x in zip(mapped, xs):
-                full[i] = x
-            return None, vf(*full)
+            return None, vf(*with_mapped(args, mapped, xs))
 
         _, ys = jax.lax.scan(one, None, [jax.tree_util.tree_map(split, args[i]) for i in mapped])
         return jax.tree_util.tree_map(lambda y: y.swapaxes(0, 1).reshape(S * G, *y.shape[2:])[:B], ys)
 
-    return run
+    def run_live(live, *args):
+        mapped, B = parse(args)
+        live = jnp.asarray(live, bool)
+        if live.shape != (B,):
+            raise ValueError(f"live: allowed a bool mask of the batch's shape ({B},); got {live.shape}")
+        S = 1 if group is None else math.ceil(B / group)
+        G = math.ceil(B / S)
+        # ranks: the live elements first, each part in batch order; group s runs ranks s G .. s G + G - 1, the
+        # padding past B (index B) gathers a copy of the last element and its outputs are dropped by the scatter
+        order = jnp.argsort(~live, stable=True).astype(jnp.int32)
+        idx = jnp.concatenate([order, jnp.full(S * G - B, B, jnp.int32)]).reshape(S, G)
+        runs = jnp.any(jnp.take(live, idx, mode="fill", fill_value=False), axis=1)  # (S,)
+
+        def take(s):  # group s's mapped arguments
+            return [jax.tree_util.tree_map(lambda x: jnp.take(x, idx[s], axis=0, mode="clip"), args[i])
+                    for i in mapped]
+
+        group_args = [jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((G, *x.shape[1:]), x.dtype), args[i])
+                      for i in mapped]
+        shapes = jax.eval_shape(lambda xs: vf(*with_mapped(args, mapped, xs)), group_args)
+        zeros = lambda: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)  # noqa: E731
+
+        def one(_, s):
+            return None, jax.lax.cond(runs[s], lambda: vf(*with_mapped(args, mapped, take(s))), zeros)
+
+        _, ys = jax.lax.scan(one, None, jnp.arange(S))  # (S, G, ...) a leaf
+        flat = idx.reshape(-1)
+        return jax.tree_util.tree_map(
+            lambda y: jnp.zeros((B, *y.shape[2:]), y.dtype).at[flat].set(y.reshape(S * G, *y.shape[2:]),
+                                                                         mode="drop"), ys)
+
+    return run_live if live else run
 
 
 # ----------------------------------------------------------------------------------------- CPU back end
@@ -266,7 +310,9 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
     B = len(seeds)
     astate = jax.jit(jax.vmap(c_init))(jnp.asarray(obs["q"], jnp.float32), k_ctrl)
     mstate = jax.vmap(lambda _: sensors.marker_init())(jnp.arange(B))
-    step = jax.jit(grouped_vmap(c_step, ep.cfg.controller_group, in_axes=(0, 0, None, None)))
+    step = jax.jit(grouped_vmap(c_step, ep.cfg.controller_group, in_axes=(0, 0, None, None), live=True))
+    keep = jax.jit(lambda live, new, old: jax.tree_util.tree_map(  # an episode done stays as it was
+        lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (a.ndim - 1)), a, b), new, old))
     m_obs = jax.jit(jax.vmap(sensors.marker_observe))
     noise = jax.jit(jax.vmap(lambda d, k: sensors.add_depth_noise(d, k, cfg.intr)))
     H, W = cfg.intr.height, cfg.intr.width
@@ -277,6 +323,7 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
     bin_z = ep.info["bin_z"]
     modes_max = np.zeros(B, int)
     trace = []
+    live = np.ones(B, bool)  # episodes not yet done: a done one is no longer sensed, controlled or stepped
     for k in range(ep.n_ticks):
         t = k * ep.dt
         datas, models = state.datas, state.models
@@ -289,14 +336,16 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
                                                              ep.bin_body)
             pose4 = np.concatenate([obs["bin_pose"][:, :2], np.full((B, 1), bin_z), obs["bin_pose"][:, 2:3]], 1)
             ks = jax.vmap(lambda kk: jax.random.fold_in(kk, k))(k_sens)
-            mstate, z, seen = m_obs(mstate, jnp.asarray(pose4, jnp.float32), jnp.asarray(vis), ks)
+            new_mstate, z, seen = m_obs(mstate, jnp.asarray(pose4, jnp.float32), jnp.asarray(vis), ks)
+            mstate = keep(jnp.asarray(live), new_mstate, mstate)
             marker = np.asarray(z)[:, [0, 1, 3]]
             has_marker = np.asarray(seen)
         else:
             has_marker = np.zeros(B, bool)
         depth_tick = k % cfg.depth_every == 0
         if depth_tick:
-            for i, (m, d) in enumerate(zip(models, datas)):
+            for i in np.flatnonzero(live):
+                m, d = models[i], datas[i]
                 Tc = sensors.camera_pose_from_data(d.cam_xpos[ep.wrist_cam], d.cam_xmat[ep.wrist_cam])
                 depth[i] = sensors.depth_image_mujoco(m, d, Tc, cfg.intr, bodyexclude=ep.flange_body)
             ks = jax.vmap(lambda kk: jax.random.fold_in(kk, 100000 + k))(k_sens)
@@ -308,17 +357,19 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
                           force=jnp.asarray(obs["contact_force"], jnp.float32),
                           attached=jnp.asarray(obs["attached"]) >= 0, depth=depth_in,
                           marker=jnp.asarray(marker), has_marker=jnp.asarray(has_marker))
-        astate, cmd = step(astate, o, abl, jnp.asarray(depth_tick))
-        modes = np.asarray(cmd.mode)
+        new_astate, cmd = step(jnp.asarray(live), astate, o, abl, jnp.asarray(depth_tick))
+        astate = keep(jnp.asarray(live), new_astate, astate)
+        modes = np.where(live, np.asarray(cmd.mode), -1)
         modes_max = np.maximum(modes_max, modes)
-        state = ep.env.step_batch(state, sim.Command(q=cmd.q, qd=cmd.qd, vacuum=cmd.vacuum))
+        state = ep.env.step_batch(state, sim.Command(q=cmd.q, qd=cmd.qd, vacuum=cmd.vacuum), live)
         obs = ep.env.observe_batch(state)
         met = state.tick.metrics
         if on_tick is not None:
             on_tick(k, state, cmd, np.asarray(depth_in))
         if record:
             trace.append(dict(t=t, mode=modes.copy(), q=np.asarray(obs["q"]).copy(),
-                              T_target=np.asarray(cmd.T_target).copy(), d_dynamic=np.asarray(cmd.d_dynamic).copy(),
+                              T_target=np.where(live[:, None, None], np.asarray(cmd.T_target), np.nan),
+                              d_dynamic=np.where(live, np.asarray(cmd.d_dynamic), np.nan),
                               force=np.asarray(obs["contact_force"]).copy(),
                               bin_pose=np.asarray(obs["bin_pose"]).copy(), depth=np.asarray(depth_in).copy()
                               if depth_tick else None,
@@ -331,8 +382,8 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
                               **({"kf_x": np.asarray(astate.kf.x).copy(),
                                   "n_maneuvers": np.asarray(astate.kf.n_maneuvers).copy()} if hasattr(astate, "kf")
                                  else {})))
-        done = np.asarray(met.success) | np.asarray(met.unstable)
-        if done.all():
+        live = ~(np.asarray(met.success) | np.asarray(met.unstable))
+        if not live.any():
             break
     return ep.results(state.tick.metrics, modes_max, k + 1, astate), trace
 

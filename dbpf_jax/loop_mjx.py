@@ -139,13 +139,28 @@ def _make_fns(ep: Episodes, record: bool):
                           depth=depth, marker=marker, has_marker=has_marker)
         return o, ms
 
-    def act(c, dyn, astate, cmd, ms, marker):
-        """One episode's env step under the controller's command, and the tick's new state and trace row."""
+    def act(c, dyn, astate, cmd, ms, marker, live):
+        """One episode's env step under the controller's command, and the tick's new state and trace row. An
+        episode already done (not live) stays as it is: its physics steps under a hold command (its own arm
+        position, the vacuum as it was) and the result is dropped, so what it records ends at its own done tick
+        whatever its batch mates do; its trace row is mode -1 and NaN commands."""
         p = with_dyn(dyn)
-        es = sim.step(p, c["env"], sim.Command(q=cmd.q, qd=cmd.qd, vacuum=cmd.vacuum))
+        es0 = c["env"]
+        hold = sim.Command(q=jnp.asarray(es0.data.qpos[np.array(p.ids["arm_qpos"])], cmd.q.dtype),
+                           qd=jnp.zeros_like(cmd.qd), vacuum=es0.vacuum)
+        sent = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b),
+                                      sim.Command(q=cmd.q, qd=cmd.qd, vacuum=jnp.asarray(cmd.vacuum, bool)), hold)
+        es = sim.step(p, es0, sent)
         new = dict(env=es, agent=astate, marker_state=ms, marker=marker, k_sens=c["k_sens"],
                    mode_max=jnp.maximum(c["mode_max"], cmd.mode.astype(jnp.int32)))
-        return new, (cmd.mode, es.data.qpos[np.array(p.ids["arm_qpos"])], cmd.T_target, cmd.q)
+        kept = {k: jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), new[k], c[k]) for k in new if k != "env"}
+        kept["env"] = sim.EnvState(data=es.data.where(~live, es0.data),
+                                   tick=jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), es.tick, es0.tick),
+                                   vacuum=jnp.where(live, es.vacuum, es0.vacuum))
+        nan = jnp.asarray(jnp.nan, cmd.q.dtype)
+        row = (jnp.where(live, cmd.mode, -1), kept["env"].data.qpos[np.array(p.ids["arm_qpos"])],
+               jnp.where(live, cmd.T_target, nan), jnp.where(live, cmd.q, nan))
+        return kept, row
 
     def view(c):  # one episode's geom poses and wrist camera frame
         return _wrist_view(p0.mx, c["env"].data, wrist_cam)
@@ -157,26 +172,30 @@ def _make_fns(ep: Episodes, record: bool):
     # per episode: state, ablation switches, (motion, speed). The controller and the depth frame's ray cast run in
     # groups of ep.cfg.controller_group episodes (their scratch memory is most of the tick's: the ray cast's is a
     # distance per pixel per geom), the kinematics, the marker and the physics on the whole batch at once
-    v_step = grouped_vmap(ep.step, ep.cfg.controller_group, in_axes=(0, 0, 0, None))
-    v_depth = grouped_vmap(noisy_depth, ep.cfg.controller_group, in_axes=(0, 0, 0, None))
+    v_step = grouped_vmap(ep.step, ep.cfg.controller_group, in_axes=(0, 0, 0, None), live=True)
+    v_depth = grouped_vmap(noisy_depth, ep.cfg.controller_group, in_axes=(0, 0, 0, None), live=True)
 
     def v_tick(k, c, abl, dyn):
         depth_tick = k % cfg.depth_every == 0  # shared by the batch: a real branch
+        live = ~done(c)  # (B,): the episodes still running; the controller and ray cast skip groups of done ones
 
         def depth_frames(c):
             poses, T = jax.vmap(view)(c)
-            return v_depth(poses, T, c["k_sens"], k)
+            return v_depth(live, poses, T, c["k_sens"], k)
 
         # Off depth ticks the controller does not read the image (its perception branch is skipped).
         B = c["k_sens"].shape[0]
         depth = jax.lax.cond(depth_tick, depth_frames, lambda c: jnp.zeros((B, H, W), jnp.float32), c)
         o, ms = jax.vmap(sense, in_axes=(None, 0, 0, 0))(k, c, dyn, depth)
-        astate, cmd = v_step(c["agent"], o, abl, depth_tick)
-        return jax.vmap(act)(c, dyn, astate, cmd, ms, o.marker)
+        astate, cmd = v_step(live, c["agent"], o, abl, depth_tick)
+        return jax.vmap(act)(c, dyn, astate, cmd, ms, o.marker, live)
+
+    def done(c):  # (B,) an episode ends at its success or when its physics turns unstable
+        m = c["env"].tick.metrics
+        return m.success | m.unstable
 
     def all_done(c):
-        m = c["env"].tick.metrics
-        return jnp.all(m.success | m.unstable)
+        return jnp.all(done(c))
 
     def chunk(carry, abl, dyn):
         """`chunk_ticks` ticks of the batch; carry = (k, n_run, batched state); abl and dyn = (motion, speed)

@@ -120,19 +120,28 @@ class CpuEnv:
         tick = tick.replace(rel_prev=jnp.asarray(ph.xpos[:, ob] - ph.xpos[:, cup][:, None]))
         return CpuState(tick=tick, vacuum=np.zeros(len(datas), bool), datas=tuple(datas), models=tuple(models))
 
-    def step_batch(self, state: CpuState, cmd: Command) -> CpuState:
+    def step_batch(self, state: CpuState, cmd: Command, live=None) -> CpuState:
+        """One control tick of the batch. live: (B,) bool, the episodes to step (None: all); the others keep
+        their physics, tick state and vacuum as they are (an episode done stays done as it ended)."""
         datas, models = state.datas, state.models
+        live = np.ones(len(datas), bool) if live is None else np.asarray(live, bool)
+        if live.shape != (len(datas),):
+            raise ValueError(f"live: allowed a bool mask of the batch's shape ({len(datas)},); got {live.shape}")
         bq = np.asarray(self.ids["bin_qpos"])
         time = np.array([d.time for d in datas], np.float32)
         bin_xy = np.asarray(self.params.bin_start) + np.stack([d.qpos[bq] for d in datas])
         ctrl, eq_active = self._pre(state.tick, time, bin_xy.astype(np.float32), cmd)
         ctrl, eq_active = np.asarray(ctrl, np.float64), np.asarray(eq_active)
         eq_rows = np.asarray(state.tick.eq_data, np.float64)
-        futs = [self._pool.submit(self._advance, i, models[i], datas[i], ctrl[i], eq_active[i], eq_rows[i])
-                for i in range(len(datas))]
-        bad = np.array([f.result() for f in futs]) | np.asarray(state.tick.metrics.unstable)
-        vacuum = np.asarray(cmd.vacuum, bool)
+        futs = {i: self._pool.submit(self._advance, i, models[i], datas[i], ctrl[i], eq_active[i], eq_rows[i])
+                for i in np.flatnonzero(live)}
+        bad = np.array([futs[i].result() if i in futs else False for i in range(len(datas))])
+        bad = bad | np.asarray(state.tick.metrics.unstable)
+        vacuum = np.where(live, np.asarray(cmd.vacuum, bool), state.vacuum)
         tick = self._post(state.tick, self._batch_physics(datas), vacuum, bad)
+        if not live.all():
+            tick = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (np.ndim(a) - 1)), a, b), tick, state.tick)
         return CpuState(tick=tick, vacuum=vacuum, datas=datas, models=models)
 
     def observe_batch(self, state: CpuState) -> dict:

@@ -30,3 +30,42 @@ def test_tiny_sweep_really_picks(tmp_path):
     # a second run resumes: nothing left to do
     assert dbpf(["sweep", str(cfg), "--db", str(db), "--backend", "cpu", "--quality", "fast", "--no-progress"]) == 0
     assert sqlite3.connect(db).execute("SELECT COUNT(*) FROM trials").fetchone()[0] == 2
+
+
+def test_an_episode_done_stays_as_it_ended_whatever_its_batch_mates_do():
+    """Two episodes in one C MuJoCo batch, the controller one episode a group: once the first is done (its pick
+    held), it is no longer stepped, sensed or controlled while the other runs on -- its physics, metrics and
+    task counters stay as they were at its done tick (bit for bit), its controller group is skipped (its command
+    comes back zero), and its TrialResult is that of the same seed run alone (its smallest robot-environment
+    distance within 0.1 mm: a batch of one's floats differ from a batch of two's by ulps before its done tick)."""
+    import dataclasses
+
+    import numpy as np
+
+    from dbpf_jax import loop
+    from dbpf_jax.experiments import Cell
+
+    cfg = dataclasses.replace(loop.LoopConfig.quality("fast"), controller_group=1, max_time=12.0)
+    ep = loop.Episodes(Cell(bin="middle", objects=1, arrangement="neat", motion="constant", speed=0.06), "cpu", cfg)
+    ticks = []
+
+    def on_tick(k, state, cmd, depth):
+        m = state.tick.metrics
+        ticks.append(dict(qpos=np.stack([d.qpos.copy() for d in state.datas]), cmd_q=np.asarray(cmd.q).copy(),
+                          done=np.asarray(m.success) | np.asarray(m.unstable),
+                          metrics=[np.asarray(x).copy() for x in (m.success, m.t_lift, m.collision, m.min_env_dist)]))
+
+    seeds = [0, 1]
+    res, _ = loop.run_cpu(ep, "dbpf", seeds, on_tick=on_tick)
+    done_at = [next((k for k, t in enumerate(ticks) if t["done"][i]), None) for i in range(2)]
+    assert all(r.success for r in res) and None not in done_at and done_at[0] != done_at[1], (res, done_at)
+    a, b = (0, 1) if done_at[0] < done_at[1] else (1, 0)
+    ka = done_at[a]
+    for t in ticks[ka + 1:]:
+        assert np.array_equal(t["qpos"][a], ticks[ka]["qpos"][a])
+        assert all(np.array_equal(x[a], y[a]) for x, y in zip(t["metrics"], ticks[ka]["metrics"]))
+        assert np.all(t["cmd_q"][a] == 0.0)  # its group was skipped
+    assert not np.array_equal(ticks[-1]["qpos"][b], ticks[ka]["qpos"][b])  # the other ran on
+    alone, _ = loop.run_cpu(ep, "dbpf", [seeds[a]])  # the controller's floats of a batch of one differ by ulps
+    assert dataclasses.replace(alone[0], min_env_dist=None) == dataclasses.replace(res[a], min_env_dist=None)
+    assert abs(alone[0].min_env_dist - res[a].min_env_dist) < 1e-4, (alone[0], res[a])

@@ -94,6 +94,33 @@ def test_grouped_vmap_gives_vmaps_floats_for_any_group(group):
             np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=3e-7, atol=2e-7)
 
 
+@pytest.mark.parametrize("group", [None, 1, 2, 3, 4, 11, 20])
+def test_grouped_vmap_live_runs_only_the_groups_of_live_elements(group):
+    """grouped_vmap(live=True) against jax.vmap on 11 episodes under live masks from none to all: every live
+    episode gets vmap's outputs (within an ulp, as above) wherever it is gathered to; the live ones fill the first
+    ceil(L / G) groups and the rest are skipped, so exactly G ceil(L / G) - L episodes that are not live (the first
+    ones in batch order) get computed outputs and the others zeros."""
+    f, (a, b) = _grouped_case()
+    ref = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(a, b, True)
+    run = jax.jit(loop.grouped_vmap(f, group, in_axes=(0, 0, None), live=True))
+    B = 11
+    S = 1 if group is None else -(-B // group)
+    G = -(-B // S)
+    for seed, share in enumerate([0.0, 0.1, 0.5, 0.8, 1.0]):
+        live = np.random.default_rng(seed).random(B) < share
+        out = run(live, a, b, True)
+        L = int(live.sum())
+        computed = np.flatnonzero(~live)[:G * -(-L // G) - L]
+        for u, v in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(ref)):
+            u, v = np.asarray(u), np.asarray(v)
+            np.testing.assert_allclose(u[live], v[live], rtol=3e-7, atol=2e-7)
+            np.testing.assert_allclose(u[computed], v[computed], rtol=3e-7, atol=2e-7)
+            skipped = np.setdiff1d(np.flatnonzero(~live), computed)
+            assert np.all(u[skipped] == 0), (group, live, skipped)
+    with pytest.raises(ValueError, match=r"live: allowed a bool mask of the batch's shape \(11,\)"):
+        run(np.ones(10, bool), a, b, True)
+
+
 def test_grouped_vmap_holds_one_groups_intermediates():
     """XLA's planned scratch memory (the CPU's buffer assignment) of a function with a large intermediate falls
     with the group: the groups run one after the other, each group's intermediates freed before the next."""
