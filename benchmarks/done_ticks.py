@@ -135,7 +135,7 @@ def main_mjx(a):
     rows, changed = [], 0
     for i, t in enumerate(trials):
         f = first[i]
-        ok = f < 0 or (bool(np.all(stopped[f:, i])) and bool(np.all(q[f - 1:, i] == q[f - 1, i])))
+        ok = bool(f < 0 or (np.all(stopped[f:, i]) and np.all(q[f - 1:, i] == q[f - 1, i])))
         changed += not ok
         rows.append(dict(trial=t, success=bool(res[i].success), total_time=res[i].total_time,
                          done_tick=int(done_tick[i]) if f >= 0 else None, unchanged_after_done=ok))

@@ -24,6 +24,7 @@
 #   loopvar   benchmarks/closed_loop.py --full under each of LOOP_VARIANTS (benchmarks/_variants.py), 1,024 episodes
 #   groups    benchmarks/closed_loop.py --full at each BATCH:GROUP of GROUP_RUNS (the controller in groups of GROUP)
 #   grid      Tables I-III's 3,800 DBPF trials at once from empty databases (GRID_SHARDS processes a table), timed
+#   freeze    benchmarks/done_ticks.py --backend mjx: a done episode stays frozen; the controller group-ticks skipped
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
 #             COST_HLO=1: and the compiled module's text, controller_step_hlo.txt.gz; COST_TIME=REPS: and the
 #             step's run time at the episodes' start, with its commands in controller_step_out.npz;
@@ -289,6 +290,13 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       done
       collect_json "$OUT/loop_variants.json" /tmp/loop_variants/*/closed_loop.json
       grep -E '^\{|Error' "$OUT/loopvar.log" | tail -12 ;;
+    freeze)  # benchmarks/done_ticks.py on MJX: one cell's trials as one batch with its trace (default Table III's cell
+      # 6, trials 0-99, the controller in groups of 25): each episode's done tick, that a done episode's joints and
+      # mode stay frozen after it, and the share of controller group-ticks the loop skips; $OUT/done_ticks_mjx.json
+      python3 benchmarks/done_ticks.py --backend mjx --mjx-impl "$(mjx_impl)" --config "${FREEZE_CONFIG:-table3}" \
+        --cell "${FREEZE_CELL:-6}" --trials "${FREEZE_TRIALS:-0-99}" --controller-group "${FREEZE_GROUP:-25}" \
+        --out "$OUT/done_ticks_mjx.json" > "$OUT/freeze.log" 2>&1
+      grep -E '^\{|Error|wrote' "$OUT/freeze.log" | tail -6 ;;
     groups)  # closed_loop.py --full at each BATCH:GROUP of GROUP_RUNS (default "8192:512 1024:256 1024:none";
       # none: the whole batch at once), one process each, one after the other, all in $OUT/loop_groups.json, rows
       # to $OUT/groups.log as measured: the GPU peak and rate of the controller in groups (LoopConfig.controller_group);
