@@ -57,6 +57,9 @@ def main(argv=None) -> int:
     ap.add_argument("--group", type=int, default=None, metavar="G",
                     help="run the batch's step G episodes at a time (loop.grouped_vmap, as "
                          "LoopConfig.controller_group does in the MJX loop); default: all at once")
+    ap.add_argument("--live", type=int, default=None, metavar="L",
+                    help="compile the step as the loops run it, grouped_vmap(live=True), and time it with the "
+                         "first L episodes live and the rest done (their groups skipped)")
     ap.add_argument("--compare", type=Path, metavar="DIR",
                     help="with --time: check the commands bit for bit against DIR/controller_step_out.npz")
     a = ap.parse_args(argv)
@@ -89,8 +92,11 @@ def main(argv=None) -> int:
                         depth=spec((B, H, W)), marker=spec((B, 3)), has_marker=spec((B,), bool))
     abl = jax.tree_util.tree_map(lambda x: spec((B,) + jnp.shape(x), jnp.asarray(x).dtype), abl1)
     t0 = time.perf_counter()
-    v_step = loop.grouped_vmap(step, a.group, in_axes=(0, 0, 0, None))
-    lowered = jax.jit(v_step).lower(astate, obs, abl, spec((), bool))
+    if a.live is not None and not 0 <= a.live <= B:
+        raise SystemExit(f"--live: allowed 0..{B} (--batch); got {a.live}")
+    v_step = loop.grouped_vmap(step, a.group, in_axes=(0, 0, 0, None), live=a.live is not None)
+    live_args = () if a.live is None else (spec((B,), bool),)
+    lowered = jax.jit(v_step).lower(*live_args, astate, obs, abl, spec((), bool))
     t_lower = time.perf_counter() - t0
     compiled = lowered.compile()
     t_compile = time.perf_counter() - t0
@@ -101,7 +107,7 @@ def main(argv=None) -> int:
     temp_mb = None if ma is None else getattr(ma, "temp_size_in_bytes", 0) / 2**20
     c = cfg.controller.mppi
     res = dict(benchmark="controller_cost", variant=a.variant, device=jax.devices()[0].device_kind, batch=B,
-               group=a.group,
+               group=a.group, live=a.live,
                compile_s=t_compile, lower_s=t_lower,  # compile_s: tracing, lowering and XLA's compile together
                mppi_samples=c.num_samples, mppi_horizon=c.horizon, camera=[W, H],
                flops_per_episode=flops / B, bytes_per_episode=nbytes / B, flops_per_byte=flops / nbytes,
@@ -116,6 +122,8 @@ def main(argv=None) -> int:
                              marker=jnp.tile(jnp.array([0.0, -0.5, 0.0]), (B, 1)), has_marker=jnp.ones(B, bool))
         args = (state, real, jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), abl1),
                 jnp.asarray(False))
+        if a.live is not None:
+            args = (jnp.arange(B) < a.live, *args)
         first_s, med, best = timed(compiled, *args, reps=a.time)
         _, cmd = compiled(*args)
         out = {k: np.asarray(getattr(cmd, k)) for k in ("q", "qd", "mode", "d_dynamic", "cost")}

@@ -212,11 +212,12 @@ def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
     over); outputs are mapped along their leading axis. group None, or B <= group: plain vmap.
 
     live=True: the function takes a (B,) bool mask first, `run(live, *args)`, and runs only the groups that hold
-    a live element, the live elements gathered into the first ceil(L / G) groups (in batch order) and the rest
-    skipped by a `lax.cond`; an element that is not live gets f's outputs where its group ran and zeros where it
-    was skipped, so the caller keeps its own value for it (`jnp.where(live, out, old)`). Each live element's
-    outputs are f's on its own arguments whichever group it lands in. The gather is global: on a batch sharded
-    over several devices XLA moves the gathered elements between them.
+    a live element, the live elements gathered into the first ceil(L / G) groups and the rest skipped by a
+    `lax.cond`; an element that is not live gets f's outputs where its group ran and zeros where it was skipped,
+    so the caller keeps its own value for it (`jnp.where(live, out, old)`). Each live element's outputs are f's on
+    its own arguments whichever group it lands in; with all live, the groups are those above, element for element
+    and place for place. The gather is global: once some are done, on a batch sharded over several devices XLA
+    moves the gathered elements between them.
     """
     _check_group(group, "group")
     vf = jax.vmap(f, in_axes=in_axes)
@@ -264,11 +265,16 @@ def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
             raise ValueError(f"live: allowed a bool mask of the batch's shape ({B},); got {live.shape}")
         S = 1 if group is None else math.ceil(B / group)
         G = math.ceil(B / S)
-        # ranks: the live elements first, each part in batch order; group s runs ranks s G .. s G + G - 1, the
-        # padding past B (index B) gathers a copy of the last element and its outputs are dropped by the scatter
-        order = jnp.argsort(~live, stable=True).astype(jnp.int32)
-        idx = jnp.concatenate([order, jnp.full(S * G - B, B, jnp.int32)]).reshape(S, G)
-        runs = jnp.any(jnp.take(live, idx, mode="fill", fill_value=False), axis=1)  # (S,)
+        # The S G slots of `run`'s layout (slot e < B: element e; e >= B: a copy of the last) ranked live first,
+        # each part in that layout's order (slot e = j S + s is group s's j-th): with all live the groups are
+        # `run`'s, element for element and place for place, and as episodes end the live ones fill the first
+        # groups. A copy's target, B, is dropped by the scatter.
+        e = jnp.arange(S * G, dtype=jnp.int32)
+        src = jnp.minimum(e, B - 1)
+        tgt = jnp.where(e < B, e, B)
+        order = jnp.argsort(jnp.where(live[src], 0, S * G) + (e % S) * G + e // S)
+        idx, flat = src[order].reshape(S, G), tgt[order]
+        runs = jnp.any((live[src] & (e < B))[order].reshape(S, G), axis=1)  # (S,)
 
         def take(s):  # group s's mapped arguments
             return [jax.tree_util.tree_map(lambda x: jnp.take(x, idx[s], axis=0, mode="clip"), args[i])
@@ -283,7 +289,6 @@ def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
             return None, jax.lax.cond(runs[s], lambda: vf(*with_mapped(args, mapped, take(s))), zeros)
 
         _, ys = jax.lax.scan(one, None, jnp.arange(S))  # (S, G, ...) a leaf
-        flat = idx.reshape(-1)
         return jax.tree_util.tree_map(
             lambda y: jnp.zeros((B, *y.shape[2:]), y.dtype).at[flat].set(y.reshape(S * G, *y.shape[2:]),
                                                                          mode="drop"), ys)

@@ -96,27 +96,33 @@ def test_grouped_vmap_gives_vmaps_floats_for_any_group(group):
 
 @pytest.mark.parametrize("group", [None, 1, 2, 3, 4, 11, 20])
 def test_grouped_vmap_live_runs_only_the_groups_of_live_elements(group):
-    """grouped_vmap(live=True) against jax.vmap on 11 episodes under live masks from none to all: every live
-    episode gets vmap's outputs (within an ulp, as above) wherever it is gathered to; the live ones fill the first
-    ceil(L / G) groups and the rest are skipped, so exactly G ceil(L / G) - L episodes that are not live (the first
-    ones in batch order) get computed outputs and the others zeros."""
+    """grouped_vmap(live=True) on 11 episodes: with all live, grouped_vmap's outputs (the same groups, place for
+    place; within an ulp, as XLA's CPU code for the gather and for the reshape differ); under masks from none live to all, every live episode gets vmap's outputs (within an ulp,
+    as above) wherever it is gathered to, and the groups left without one are skipped: at most ceil((L + P) / G)
+    groups run (P: the padding copies of the last episode, ranked with it), every other episode's outputs zeros."""
     f, (a, b) = _grouped_case()
     ref = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(a, b, True)
     run = jax.jit(loop.grouped_vmap(f, group, in_axes=(0, 0, None), live=True))
+    plain = jax.jit(loop.grouped_vmap(f, group, in_axes=(0, 0, None)))(a, b, True)
     B = 11
     S = 1 if group is None else -(-B // group)
     G = -(-B // S)
-    for seed, share in enumerate([0.0, 0.1, 0.5, 0.8, 1.0]):
+    all_live = run(np.ones(B, bool), a, b, True)
+    for u, v in zip(jax.tree_util.tree_leaves(all_live), jax.tree_util.tree_leaves(plain)):
+        np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=3e-7, atol=2e-7)
+    for seed, share in enumerate([0.0, 0.1, 0.5, 0.8]):
         live = np.random.default_rng(seed).random(B) < share
         out = run(live, a, b, True)
-        L = int(live.sum())
-        computed = np.flatnonzero(~live)[:G * -(-L // G) - L]
-        for u, v in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(ref)):
-            u, v = np.asarray(u), np.asarray(v)
-            np.testing.assert_allclose(u[live], v[live], rtol=3e-7, atol=2e-7)
-            np.testing.assert_allclose(u[computed], v[computed], rtol=3e-7, atol=2e-7)
-            skipped = np.setdiff1d(np.flatnonzero(~live), computed)
-            assert np.all(u[skipped] == 0), (group, live, skipped)
+        L, P = int(live.sum()), (S * G - B) * bool(live[-1])
+        max_run = G * -(-(L + P) // G) - P  # real episodes in the groups that may run
+        rows = [np.concatenate([np.asarray(u).reshape(B, -1) for u in jax.tree_util.tree_leaves(out)], 1)]
+        ref_rows = np.concatenate([np.asarray(v).reshape(B, -1) for v in jax.tree_util.tree_leaves(ref)], 1)
+        rows = rows[0]
+        np.testing.assert_allclose(rows[live], ref_rows[live], rtol=3e-7, atol=2e-7)
+        zero = np.all(rows == 0, axis=1)
+        computed = ~zero & ~live
+        np.testing.assert_allclose(rows[computed], ref_rows[computed], rtol=3e-7, atol=2e-7)
+        assert L + computed.sum() <= max_run and zero.sum() >= B - max_run, (group, live, zero)
     with pytest.raises(ValueError, match=r"live: allowed a bool mask of the batch's shape \(11,\)"):
         run(np.ones(10, bool), a, b, True)
 
