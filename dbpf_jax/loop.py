@@ -316,8 +316,7 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
     astate = jax.jit(jax.vmap(c_init))(jnp.asarray(obs["q"], jnp.float32), k_ctrl)
     mstate = jax.vmap(lambda _: sensors.marker_init())(jnp.arange(B))
     step = jax.jit(grouped_vmap(c_step, ep.cfg.controller_group, in_axes=(0, 0, None, None), live=True))
-    keep = jax.jit(lambda live, new, old: jax.tree_util.tree_map(  # an episode done stays as it was
-        lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (a.ndim - 1)), a, b), new, old))
+    keep = jax.jit(sim.keep_where)  # an episode done stays as it was
     m_obs = jax.jit(jax.vmap(sensors.marker_observe))
     noise = jax.jit(jax.vmap(lambda d, k: sensors.add_depth_noise(d, k, cfg.intr)))
     H, W = cfg.intr.height, cfg.intr.width

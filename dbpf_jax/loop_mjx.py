@@ -148,14 +148,13 @@ def _make_fns(ep: Episodes, record: bool):
         es0 = c["env"]
         hold = sim.Command(q=jnp.asarray(es0.data.qpos[np.array(p.ids["arm_qpos"])], cmd.q.dtype),
                            qd=jnp.zeros_like(cmd.qd), vacuum=es0.vacuum)
-        sent = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b),
-                                      sim.Command(q=cmd.q, qd=cmd.qd, vacuum=jnp.asarray(cmd.vacuum, bool)), hold)
+        sent = sim.keep_where(live, sim.Command(q=cmd.q, qd=cmd.qd, vacuum=jnp.asarray(cmd.vacuum, bool)), hold)
         es = sim.step(p, es0, sent)
         new = dict(env=es, agent=astate, marker_state=ms, marker=marker, k_sens=c["k_sens"],
                    mode_max=jnp.maximum(c["mode_max"], cmd.mode.astype(jnp.int32)))
-        kept = {k: jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), new[k], c[k]) for k in new if k != "env"}
-        kept["env"] = sim.EnvState(data=es.data.where(~live, es0.data),
-                                   tick=jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), es.tick, es0.tick),
+        kept = sim.keep_where(live, {k: v for k, v in new.items() if k != "env"}, {k: c[k] for k in new if k != "env"})
+        kept["env"] = sim.EnvState(data=es.data.where(~live, es0.data),  # Warp's shared contact buffer left alone
+                                   tick=sim.keep_where(live, es.tick, es0.tick),
                                    vacuum=jnp.where(live, es.vacuum, es0.vacuum))
         nan = jnp.asarray(jnp.nan, cmd.q.dtype)
         row = (jnp.where(live, cmd.mode, -1), kept["env"].data.qpos[np.array(p.ids["arm_qpos"])],

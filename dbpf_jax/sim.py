@@ -449,6 +449,16 @@ def init_tick(p: Params, key: jax.Array, x0: jax.Array) -> Tick:
                 t_robot_start=inf, plan_speed=speeds, push_t0=t0, push_v=v, push_dt=dt, metrics=m)
 
 
+def keep_where(live, new, old):
+    """new where live, old elsewhere, leaf by leaf: live () (one episode) or (B,) (a batch, the leaves' leading
+    axis); how a done episode keeps its state in both back ends."""
+    def pick(a, b):
+        c = jnp.asarray(live)
+        return jnp.where(c.reshape(c.shape + (1,) * (jnp.ndim(a) - c.ndim)), a, b)
+
+    return jax.tree_util.tree_map(pick, new, old)
+
+
 def post_tick(p: Params, tick: Tick, ph: Physics, vacuum: jax.Array, unstable: jax.Array) -> Tick:
     """Suction rule and metrics after one control tick (both back ends).
 

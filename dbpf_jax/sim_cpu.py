@@ -20,7 +20,7 @@ import numpy as np
 
 from dbpf_jax import robot, scene
 from dbpf_jax.sim import (Command, EnvConfig, Metrics, Physics, Tick, arm_ctrl, bin_velocity, init_tick,
-                          initial_qpos, make_params, post_tick)
+                          initial_qpos, keep_where, make_params, post_tick)
 
 
 _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -140,8 +140,7 @@ class CpuEnv:
         vacuum = np.where(live, np.asarray(cmd.vacuum, bool), state.vacuum)
         tick = self._post(state.tick, self._batch_physics(datas), vacuum, bad)
         if not live.all():
-            tick = jax.tree_util.tree_map(
-                lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (np.ndim(a) - 1)), a, b), tick, state.tick)
+            tick = keep_where(live, tick, state.tick)
         return CpuState(tick=tick, vacuum=vacuum, datas=datas, models=models)
 
     def observe_batch(self, state: CpuState) -> dict:

@@ -97,9 +97,10 @@ def test_grouped_vmap_gives_vmaps_floats_for_any_group(group):
 @pytest.mark.parametrize("group", [None, 1, 2, 3, 4, 11, 20])
 def test_grouped_vmap_live_runs_only_the_groups_of_live_elements(group):
     """grouped_vmap(live=True) on 11 episodes: with all live, grouped_vmap's outputs (the same groups, place for
-    place; within an ulp, as XLA's CPU code for the gather and for the reshape differ); under masks from none live to all, every live episode gets vmap's outputs (within an ulp,
-    as above) wherever it is gathered to, and the groups left without one are skipped: at most ceil((L + P) / G)
-    groups run (P: the padding copies of the last episode, ranked with it), every other episode's outputs zeros."""
+    place; within an ulp, as XLA's CPU code for the gather and for the reshape differ); under masks from none live
+    to all, every live episode gets vmap's outputs (within an ulp) wherever it is gathered to, and the groups left
+    without one are skipped: at most ceil((L + P) / G) groups run (P: the padding copies of the last episode,
+    ranked with it), every other episode's outputs zeros."""
     f, (a, b) = _grouped_case()
     ref = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(a, b, True)
     run = jax.jit(loop.grouped_vmap(f, group, in_axes=(0, 0, None), live=True))
