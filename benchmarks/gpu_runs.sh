@@ -98,6 +98,8 @@
 # .warpcache/warp_cache.tar.xz (15.2 MB), which does not fit beside call 1's or call 2's carry (65.3 MB with the
 # 14.1 MB tree): carry it in a call of its own, [".warpcache", ".gpu"] with `bash benchmarks/gpu_runs.sh` (it only
 # unpacks), between calls 2 and 3.
+# On 2026-12-24 08:56 a fresh H200 (839 s left) took the install, the part's copy and the cache's unpacking in
+# 98 s of device time with its start, and was taken back during `warp grid` (334 s charged, nothing returned).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
