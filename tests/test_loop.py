@@ -34,10 +34,10 @@ def test_tiny_sweep_really_picks(tmp_path):
 
 def test_an_episode_done_stays_as_it_ended_whatever_its_batch_mates_do():
     """Two episodes in one C MuJoCo batch, the controller one episode a group: once the first is done (its pick
-    held), it is no longer stepped, sensed or controlled while the other runs on -- its physics, metrics and
-    task counters stay as they were at its done tick (bit for bit), its controller group is skipped (its command
-    comes back zero), and its TrialResult is that of the same seed run alone (its smallest robot-environment
-    distance within 0.1 mm: a batch of one's floats differ from a batch of two's by ulps before its done tick)."""
+    held), it is no longer stepped, sensed or controlled while the other runs on -- its physics and metrics stay
+    as they were at its done tick (bit for bit) and its controller group is skipped (its command comes back
+    zero). Its TrialResult (TT, collision, min_env_dist, the task counters) is the same, bit for bit, beside a
+    batch mate that ends 29 ticks later: the record ends at its own done tick."""
     import dataclasses
 
     import numpy as np
@@ -46,26 +46,29 @@ def test_an_episode_done_stays_as_it_ended_whatever_its_batch_mates_do():
     from dbpf_jax.experiments import Cell
 
     cfg = dataclasses.replace(loop.LoopConfig.quality("fast"), controller_group=1, max_time=12.0)
-    ep = loop.Episodes(Cell(bin="middle", objects=1, arrangement="neat", motion="constant", speed=0.06), "cpu", cfg)
-    ticks = []
+    ep = loop.Episodes(Cell(bin="middle", objects=1, arrangement="neat", motion="constant", speed=0.1), "cpu", cfg)
 
-    def on_tick(k, state, cmd, depth):
-        m = state.tick.metrics
-        ticks.append(dict(qpos=np.stack([d.qpos.copy() for d in state.datas]), cmd_q=np.asarray(cmd.q).copy(),
-                          done=np.asarray(m.success) | np.asarray(m.unstable),
-                          metrics=[np.asarray(x).copy() for x in (m.success, m.t_lift, m.collision, m.min_env_dist)]))
+    def run(seeds):
+        ticks = []
 
-    seeds = [0, 1]
-    res, _ = loop.run_cpu(ep, "dbpf", seeds, on_tick=on_tick)
-    done_at = [next((k for k, t in enumerate(ticks) if t["done"][i]), None) for i in range(2)]
-    assert all(r.success for r in res) and None not in done_at and done_at[0] != done_at[1], (res, done_at)
-    a, b = (0, 1) if done_at[0] < done_at[1] else (1, 0)
-    ka = done_at[a]
+        def on_tick(k, state, cmd, depth):
+            m = state.tick.metrics
+            ticks.append(dict(qpos=np.stack([d.qpos.copy() for d in state.datas]), cmd_q=np.asarray(cmd.q).copy(),
+                              done=np.asarray(m.success) | np.asarray(m.unstable),
+                              metrics=[np.asarray(x).copy() for x in (m.success, m.t_lift, m.collision,
+                                                                      m.min_env_dist)]))
+
+        res, _ = loop.run_cpu(ep, "dbpf", seeds, on_tick=on_tick)
+        return res, ticks, [next((k for k, t in enumerate(ticks) if t["done"][i]), None) for i in range(2)]
+
+    res, ticks, done_at = run([5, 3])  # done at ticks 337 and 347 on this CPU
+    assert all(r.success for r in res) and done_at[0] < done_at[1], (res, done_at)
+    ka = done_at[0]
     for t in ticks[ka + 1:]:
-        assert np.array_equal(t["qpos"][a], ticks[ka]["qpos"][a])
-        assert all(np.array_equal(x[a], y[a]) for x, y in zip(t["metrics"], ticks[ka]["metrics"]))
-        assert np.all(t["cmd_q"][a] == 0.0)  # its group was skipped
-    assert not np.array_equal(ticks[-1]["qpos"][b], ticks[ka]["qpos"][b])  # the other ran on
-    alone, _ = loop.run_cpu(ep, "dbpf", [seeds[a]])  # the controller's floats of a batch of one differ by ulps
-    assert dataclasses.replace(alone[0], min_env_dist=None) == dataclasses.replace(res[a], min_env_dist=None)
-    assert abs(alone[0].min_env_dist - res[a].min_env_dist) < 1e-4, (alone[0], res[a])
+        assert np.array_equal(t["qpos"][0], ticks[ka]["qpos"][0])
+        assert all(np.array_equal(x[0], y[0]) for x, y in zip(t["metrics"], ticks[ka]["metrics"]))
+        assert np.all(t["cmd_q"][0] == 0.0)  # its group was skipped
+    assert not np.array_equal(ticks[-1]["qpos"][1], ticks[ka]["qpos"][1])  # the other ran on
+    res2, _, done2 = run([5, 4])  # the other done at 376: the batch runs 29 ticks longer
+    assert done2[0] == ka and done2[1] > done_at[1], (done2, done_at)
+    assert res2[0] == res[0], (res2[0], res[0])
