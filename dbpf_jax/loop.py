@@ -452,9 +452,10 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         out = run_mjx(ep, list(methods), seeds, cells=list(cells))[0]
         run_batch.batch_used = max(getattr(run_batch, "batch_used", 0) or 0, ep.batch_used)
         tm = ep.timing
-        log.info("MJX batch of %d: setup %.1f s, first chunk (compile + %d ticks) %.1f s, %d more chunks "
-                 "%.2f s each (median)", len(seeds), tm["setup_s"], lc.chunk_ticks, tm["chunk_s"][0],
-                 len(tm["chunk_s"]) - 1, float(np.median(tm["chunk_s"][1:])) if len(tm["chunk_s"]) > 1 else 0.0)
+        log.info("MJX batch of %d: setup %.1f s (with the chunk program's compile where the memory fit did not "
+                 "make it), %d chunks of %d ticks %.2f s each (median; the first %.2f s, the slowest %.2f s)",
+                 len(seeds), tm["setup_s"], len(tm["chunk_s"]), lc.chunk_ticks, float(np.median(tm["chunk_s"])),
+                 tm["chunk_s"][0], max(tm["chunk_s"]))
         return out
 
     def group(cell: Cell, method: str):

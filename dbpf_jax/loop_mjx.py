@@ -262,18 +262,41 @@ def device_memory_limit(devices=None) -> int | None:
     return min(lims) if lims and all(lims) else None
 
 
+def _placements(B_pad: int, devices):
+    """The shardings a batch's chunk call takes its arguments in: the episodes' leaves split over the devices
+    ("ep"), the tick and run counters replicated."""
+    _, sharding, _ = _keys_and_sharding(list(range(B_pad)), devices)
+    return sharding, NamedSharding(sharding.mesh, P())
+
+
+def compiled_chunk(ep: Episodes, B_pad: int, record: bool = False, devices=None):
+    """The chunk program of a B_pad batch compiled ahead of time for the shardings `initial_carry` places its
+    arguments in, once per (batch, record, devices) and kept on `ep`: the memory fit and every chunk of the run
+    use this one executable. (Calling the jitted chunk instead compiles it again for the first call's argument
+    placements, and a third time for the second call's, whose carry comes back from the first with XLA's output
+    shardings.)"""
+    devices = list(jax.devices() if devices is None else devices)
+    cache = ep.__dict__.setdefault("_mjx_compiled", {})
+    key = (B_pad, record, tuple(str(d) for d in devices))
+    if key not in cache:
+        keys, sharding, _ = _keys_and_sharding(list(range(B_pad)), devices)
+        _, rep = _placements(B_pad, devices)
+        init, chunk = _fns(ep, record)
+        abl, dyn = episode_args(ep, ["dbpf"] * B_pad, None, B_pad)
+        spec = lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh)  # noqa: E731
+        state = jax.tree_util.tree_map(lambda x: spec(x, sharding), jax.eval_shape(init, keys, dyn))
+        scalar = jax.ShapeDtypeStruct((), jnp.int32, sharding=rep)
+        args = jax.tree_util.tree_map(lambda x: spec(x, sharding), (abl, dyn))
+        cache[key] = chunk.lower((scalar, scalar, state), *args).compile()
+    return cache[key]
+
+
 def chunk_memory(ep: Episodes, batch: int, record: bool = False, devices=None) -> int | None:
     """Bytes per device the compiled chunk program of `batch` episodes plans to use (XLA's memory analysis:
     arguments + outputs - donated aliases + temporaries), None where XLA gives no analysis. Compiles the
-    program (kept for the run) but allocates nothing."""
-    keys, sharding, B_pad = _keys_and_sharding(list(range(batch)), devices)
-    init, chunk = _fns(ep, record)
-    abl, dyn = episode_args(ep, ["dbpf"] * B_pad, None, B_pad)
-    shapes = jax.eval_shape(init, keys, dyn)
-    state = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
-    scalar = jax.ShapeDtypeStruct((), jnp.int32)
-    m = chunk.lower((scalar, scalar, state), abl, dyn).compile()
-    m = m.memory_analysis()
+    program (`compiled_chunk`, kept for the run) but allocates nothing."""
+    _, _, B_pad = _keys_and_sharding(list(range(batch)), devices)
+    m = compiled_chunk(ep, B_pad, record, devices).memory_analysis()
     if m is None:
         return None
     return int(m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes + m.temp_size_in_bytes)
@@ -316,7 +339,8 @@ def initial_carry(ep: Episodes, seeds, record: bool = False, devices=None, metho
         methods = [methods] * len(seeds)
     abl, dyn = jax.device_put(episode_args(ep, methods, cells, B_pad), sharding)
     state = jax.device_put(init(jax.device_put(keys, sharding), dyn), sharding)
-    return (jnp.int32(0), jnp.int32(0), state), chunk, B_pad, (abl, dyn)
+    k, n_run = jax.device_put((jnp.int32(0), jnp.int32(0)), _placements(B_pad, devices)[1])  # two buffers: donated
+    return (k, n_run, state), chunk, B_pad, (abl, dyn)
 
 
 def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
@@ -333,8 +357,8 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
         devices: the devices the batch is sharded over (default: all local devices).
 
     The batch is run in pieces where it does not fit the device memory (`fit_batch`); `ep.batch_used` tells.
-    `ep.timing` holds the last piece's wall times: setup_s (resets, sharding, the memory fit's compiles) and chunk_s
-    (each `chunk_ticks` scan call, the first with its compile).
+    `ep.timing` holds the last piece's wall times: setup_s (resets, sharding and, where no memory fit compiled it,
+    the chunk program's compile) and chunk_s (each `chunk_ticks` scan call).
 
     Returns:
         (results, trace): one TrialResult per seed, and the trace ([] unless record).
@@ -364,7 +388,8 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
         return results, trace
     B = len(seeds)
     t0 = time.perf_counter()
-    carry, chunk, _, (abl, dyn) = initial_carry(ep, seeds, record, devices, methods, cells)
+    carry, _, B_pad, (abl, dyn) = initial_carry(ep, seeds, record, devices, methods, cells)
+    chunk = compiled_chunk(ep, B_pad, record, devices)  # the memory fit's executable: no compile here
     jax.block_until_ready(carry)
     ep.timing = dict(setup_s=time.perf_counter() - t0, chunk_s=[])  # wall times of this batch's parts
     trace = []
@@ -379,7 +404,7 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
                                   q_cmd=q_cmd[j, :B]))
         met = carry[2]["env"].tick.metrics
         finished = bool(jnp.all(met.success | met.unstable)) or int(carry[0]) >= ep.n_ticks  # blocks on the chunk
-        ep.timing["chunk_s"].append(time.perf_counter() - t0)  # the first includes the chunk program's compile
+        ep.timing["chunk_s"].append(time.perf_counter() - t0)
         if finished:
             break
     c = jax.tree_util.tree_map(lambda x: np.asarray(x)[:B], carry[2])
