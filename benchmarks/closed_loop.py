@@ -58,10 +58,10 @@ def _device_peak_mb():
 def bench(ep: loop.Episodes, batches, chunks: int) -> list[dict]:
     rows = []
     for B in batches:
-        carry, chunk, B_pad, (abl, dyn) = loop_mjx.initial_carry(ep, list(range(B)))
+        carry, _, B_pad, (abl, dyn) = loop_mjx.initial_carry(ep, list(range(B)))
         jax.block_until_ready(carry)
         t0 = time.perf_counter()
-        compiled = chunk.lower(carry, abl, dyn).compile()
+        compiled = loop_mjx.compiled_chunk(ep, B_pad)  # the executable run_mjx runs (the memory fit's)
         t_compile = time.perf_counter() - t0
         carry, _ = compiled(carry, abl, dyn)  # warm-up chunk
         jax.block_until_ready(carry)
