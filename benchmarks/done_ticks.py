@@ -94,12 +94,13 @@ def work_shares(done_tick, ran: int, ep) -> dict:
     the L live episodes fill ceil(L / G) of the S groups (`loop.grouped_vmap(live=True)`)."""
     import math
 
+    from dbpf_jax.loop import group_layout
+
     n = len(done_tick)
     # an episode's work ends at its done tick (inclusive); one never done works every tick the batch ran
     work = np.where(done_tick >= 0, done_tick + 1, ran)
     group = ep.cfg.controller_group
-    S = 1 if group is None else math.ceil(n / group)
-    G = math.ceil(n / S)
+    S, G = group_layout(n, group)
     live = [int(np.sum(work > k)) for k in range(ran)]  # live episodes at the start of each tick
     run_groups = sum(math.ceil(L / G) for L in live)
     return dict(n_ticks_limit=int(ep.n_ticks), ticks_run=int(ran), episode_ticks=int(n * ran),

@@ -200,6 +200,13 @@ def _check_group(group, name: str) -> None:
         raise ValueError(f"{name}: allowed None or an integer >= 1; got {group!r}")
 
 
+def group_layout(B: int, group: int | None) -> tuple[int, int]:
+    """(S, G): `grouped_vmap`'s S = ceil(B / group) groups of G = ceil(B / S) for a batch of B (one group of B
+    where group is None or B <= group)."""
+    S = 1 if group is None else math.ceil(B / group)
+    return S, math.ceil(B / S)
+
+
 def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
     """`jax.vmap(f, in_axes)` that runs at most `group` elements of the batch at once: the batch (B > group) is
     cut into S = ceil(B / group) groups of ceil(B / S) and a `lax.scan` runs them one after the other, so f's
@@ -244,8 +251,7 @@ def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
         mapped, B = parse(args)
         if B <= group:
             return vf(*args)
-        S = math.ceil(B / group)
-        G = math.ceil(B / S)
+        S, G = group_layout(B, group)
 
         def split(x):  # (B, ...) -> (S, G, ...): group s = elements s, s + S, ...
             if S * G > B:
@@ -263,8 +269,7 @@ def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
         live = jnp.asarray(live, bool)
         if live.shape != (B,):
             raise ValueError(f"live: allowed a bool mask of the batch's shape ({B},); got {live.shape}")
-        S = 1 if group is None else math.ceil(B / group)
-        G = math.ceil(B / S)
+        S, G = group_layout(B, group)
         # The S G slots of `run`'s layout (slot e < B: element e; e >= B: a copy of the last) ranked live first,
         # each part in that layout's order (slot e = j S + s is group s's j-th): with all live the groups are
         # `run`'s, element for element and place for place, and as episodes end the live ones fill the first

@@ -150,9 +150,9 @@ def _make_fns(ep: Episodes, record: bool):
                            qd=jnp.zeros_like(cmd.qd), vacuum=es0.vacuum)
         sent = sim.keep_where(live, sim.Command(q=cmd.q, qd=cmd.qd, vacuum=jnp.asarray(cmd.vacuum, bool)), hold)
         es = sim.step(p, es0, sent)
-        new = dict(env=es, agent=astate, marker_state=ms, marker=marker, k_sens=c["k_sens"],
-                   mode_max=jnp.maximum(c["mode_max"], cmd.mode.astype(jnp.int32)))
-        kept = sim.keep_where(live, {k: v for k, v in new.items() if k != "env"}, {k: c[k] for k in new if k != "env"})
+        rest = dict(agent=astate, marker_state=ms, marker=marker, k_sens=c["k_sens"],
+                    mode_max=jnp.maximum(c["mode_max"], cmd.mode.astype(jnp.int32)))
+        kept = sim.keep_where(live, rest, {k: c[k] for k in rest})
         kept["env"] = sim.EnvState(data=es.data.where(~live, es0.data),  # Warp's shared contact buffer left alone
                                    tick=sim.keep_where(live, es.tick, es0.tick),
                                    vacuum=jnp.where(live, es.vacuum, es0.vacuum))
@@ -246,11 +246,19 @@ def episode_args(ep: Episodes, methods, cells, B_pad: int):
     return abl, (jnp.stack([d[0] for d in dyns]), jnp.stack([d[1] for d in dyns]))
 
 
-def _keys_and_sharding(seeds, devices):
+def _shardings(devices) -> tuple[NamedSharding, NamedSharding, int]:
+    """(episodes split over the devices along "ep", replicated, the device count) for devices (None: all local
+    ones): where a batch's chunk call takes its per-episode leaves and its tick and run counters."""
     devices = list(jax.devices() if devices is None else devices)
-    B_pad = math.ceil(len(seeds) / len(devices)) * len(devices)
+    mesh = Mesh(np.array(devices), ("ep",))
+    return NamedSharding(mesh, P("ep")), NamedSharding(mesh, P()), len(devices)
+
+
+def _keys_and_sharding(seeds, devices):
+    sharding, _, n_dev = _shardings(devices)
+    B_pad = math.ceil(len(seeds) / n_dev) * n_dev
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds + [seeds[-1]] * (B_pad - len(seeds))])  # (B_pad, 2)
-    return keys, NamedSharding(Mesh(np.array(devices), ("ep",)), P("ep")), B_pad
+    return keys, sharding, B_pad
 
 
 def device_memory_limit(devices=None) -> int | None:
@@ -260,13 +268,6 @@ def device_memory_limit(devices=None) -> int | None:
     except Exception:  # noqa: BLE001  (CPU devices have no memory stats)
         return None
     return min(lims) if lims and all(lims) else None
-
-
-def _placements(B_pad: int, devices):
-    """The shardings a batch's chunk call takes its arguments in: the episodes' leaves split over the devices
-    ("ep"), the tick and run counters replicated."""
-    _, sharding, _ = _keys_and_sharding(list(range(B_pad)), devices)
-    return sharding, NamedSharding(sharding.mesh, P())
 
 
 def compiled_chunk(ep: Episodes, B_pad: int, record: bool = False, devices=None):
@@ -279,11 +280,11 @@ def compiled_chunk(ep: Episodes, B_pad: int, record: bool = False, devices=None)
     cache = ep.__dict__.setdefault("_mjx_compiled", {})
     key = (B_pad, record, tuple(str(d) for d in devices))
     if key not in cache:
-        keys, sharding, _ = _keys_and_sharding(list(range(B_pad)), devices)
-        _, rep = _placements(B_pad, devices)
+        sharding, rep, _ = _shardings(devices)
         init, chunk = _fns(ep, record)
         abl, dyn = episode_args(ep, ["dbpf"] * B_pad, None, B_pad)
         spec = lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh)  # noqa: E731
+        keys = jax.ShapeDtypeStruct((B_pad, 2), jnp.uint32)
         state = jax.tree_util.tree_map(lambda x: spec(x, sharding), jax.eval_shape(init, keys, dyn))
         scalar = jax.ShapeDtypeStruct((), jnp.int32, sharding=rep)
         args = jax.tree_util.tree_map(lambda x: spec(x, sharding), (abl, dyn))
@@ -295,7 +296,8 @@ def chunk_memory(ep: Episodes, batch: int, record: bool = False, devices=None) -
     """Bytes per device the compiled chunk program of `batch` episodes plans to use (XLA's memory analysis:
     arguments + outputs - donated aliases + temporaries), None where XLA gives no analysis. Compiles the
     program (`compiled_chunk`, kept for the run) but allocates nothing."""
-    _, _, B_pad = _keys_and_sharding(list(range(batch)), devices)
+    n_dev = _shardings(devices)[2]
+    B_pad = math.ceil(batch / n_dev) * n_dev
     m = compiled_chunk(ep, B_pad, record, devices).memory_analysis()
     if m is None:
         return None
@@ -339,7 +341,7 @@ def initial_carry(ep: Episodes, seeds, record: bool = False, devices=None, metho
         methods = [methods] * len(seeds)
     abl, dyn = jax.device_put(episode_args(ep, methods, cells, B_pad), sharding)
     state = jax.device_put(init(jax.device_put(keys, sharding), dyn), sharding)
-    k, n_run = jax.device_put((jnp.int32(0), jnp.int32(0)), _placements(B_pad, devices)[1])  # two buffers: donated
+    k, n_run = jax.device_put((jnp.int32(0), jnp.int32(0)), _shardings(devices)[1])  # two buffers: donated
     return (k, n_run, state), chunk, B_pad, (abl, dyn)
 
 
