@@ -307,7 +307,9 @@ def chunk_memory(ep: Episodes, batch: int, record: bool = False, devices=None) -
 def fit_batch(ep: Episodes, want: int, record: bool = False, devices=None) -> tuple[int, int | None]:
     """The largest episode batch <= want (a multiple of the device count) whose chunk program fits
     MEMORY_FRACTION of each device's memory, and its planned bytes per device. Where the devices report no
-    limit (CPU), `want`. Memory grows about linearly in the batch, so one or two compiles settle it."""
+    limit (CPU), `want`. Memory grows about linearly in the batch, so one or two compiles settle it. record: the
+    program with the trace is fitted, the one run_mjx(record=True) runs (fitting the other compiled both: on the
+    GPU 2026-12-24, ~70 s more)."""
     n_dev = len(devices or jax.devices())
     limit = device_memory_limit(devices)
     batch = max(n_dev, math.ceil(want / n_dev) * n_dev)
@@ -315,7 +317,7 @@ def fit_batch(ep: Episodes, want: int, record: bool = False, devices=None) -> tu
         return want, None
     budget, seen = MEMORY_FRACTION * limit, []
     while True:
-        need = chunk_memory(ep, batch, False, devices)
+        need = chunk_memory(ep, batch, record, devices)  # the program the run uses (with its trace or not)
         if need is None or need <= budget or batch <= n_dev:
             return min(want, batch), need
         seen.append((batch, need))

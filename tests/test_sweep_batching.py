@@ -52,7 +52,10 @@ def test_fit_batch_shrinks_to_the_memory_limit(monkeypatch):
 
     def fake_memory(ep, batch, record=False, devices=None):
         calls.append(batch)
+        records.append(record)
         return int(a + b * batch)
+
+    records = []
 
     monkeypatch.setattr(loop_mjx, "chunk_memory", fake_memory)
     monkeypatch.setattr(loop_mjx, "device_memory_limit", lambda devices=None: int(L))
@@ -61,6 +64,9 @@ def test_fit_batch_shrinks_to_the_memory_limit(monkeypatch):
     assert B % n_dev == 0 and a + b * B <= loop_mjx.MEMORY_FRACTION * L
     assert B == best and len(calls) <= 3  # settles in a few compiles, close to the best
     assert loop_mjx.fit_batch(None, 100, devices=devices)[0] == 100  # fits: unchanged
+    assert not any(records)
+    assert loop_mjx.fit_batch(None, 100, record=True, devices=devices)[0] == 100
+    assert records[-1] is True  # the program with the trace is fitted, the one run_mjx(record=True) runs
     monkeypatch.setattr(loop_mjx, "device_memory_limit", lambda devices=None: None)
     assert loop_mjx.fit_batch(None, 4096, devices=devices) == (4096, None)  # CPU: no limit reported
 
