@@ -127,7 +127,15 @@ OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 # EXTRA_XLA_FLAGS appends to XLA's flags (e.g. "--xla_gpu_enable_command_buffer=" turns XLA's CUDA graphs off, to
 # see whether the MPPI step's launches are what its p99 is made of; mppi.py records XLA_FLAGS in its JSON)
+# XLA_DUMP=1: XLA dumps the loop's chunk program (module jit_chunk) as compiled; on exit its optimized HLO text
+# (each fusion's name, op_name and source line) and memory-usage report go to $OUT/xla_dump_chunk.tgz, the rest of
+# the dump (the LLVM IR and PTX, large) dropped. An XLA "Very slow compile" of `input_reduce_fusion.N` names a fusion
+# of that text (on 2026-12-24 the grid's processes spent ~2 min each on one reduction fusion, the 8,192 run > 8 min)
 export MUJOCO_GL=egl PYTHONUNBUFFERED=1 XLA_FLAGS="--xla_gpu_triton_gemm_any=true ${EXTRA_XLA_FLAGS:-}"
+if [ -n "${XLA_DUMP:-}" ]; then
+  rm -rf /tmp/xla_dump
+  XLA_FLAGS="$XLA_FLAGS --xla_dump_to=/tmp/xla_dump --xla_dump_hlo_as_text --xla_dump_hlo_module_re=jit_chunk"
+fi
 cache_home=$HOME/.cache  # Warp keeps its kernel cache in $cache_home/warp
 if [ -f .warpcache/warp_cache.tar.xz ] && [ ! -e /tmp/.dbpf_warpcache ]; then  # once a machine (see the cache stage)
   mkdir -p "$cache_home" && tar -C "$cache_home" -xJf .warpcache/warp_cache.tar.xz && touch /tmp/.dbpf_warpcache \
@@ -160,6 +168,10 @@ bundle_out() {  # the tool returns at most 8 files a call (16 MiB each, no deepe
   # `cat bundle.tgz.part-* | tar -xz`). On 2026-12-24 a call running grid, groups and profile wrote 11 files and the
   # grid's three databases did not come back. Runs on exit, also when the call's time limit stops it (SIGTERM).
   local n
+  if [ -n "${XLA_DUMP:-}" ] && [ -d /tmp/xla_dump ]; then
+    (cd /tmp/xla_dump && find . \( -name '*after_optimizations.txt' -o -name '*memory-usage-report.txt' \) -print0 | tar --null -T - -czf "$OUT/xla_dump_chunk.tgz") \
+      || echo "XLA_DUMP: no optimized HLO in /tmp/xla_dump" >&2
+  fi
   n=$(find "$OUT" -type f | wc -l)
   [ "$n" -le 8 ] && return
   tar -C "$OUT" --exclude=./device.txt -czf /tmp/out_bundle.tgz . || return
