@@ -2,7 +2,8 @@
 
 In a child process with two host devices: the chunk program of a batch that mixes DBPF variants and motion
 profiles (per-episode arguments) keeps the state's shapes, and lowering it over a two-device mesh splits every
-per-episode input along the episode axis; the same with the controller run in groups (LoopConfig.controller_group).
+per-episode input along the episode axis. The controller runs in groups of two (LoopConfig.controller_group, as the
+GPU sweeps run it); what the groups compute is tests/test_sweep_batching.py's (grouped_vmap against vmap).
 """
 
 import json
@@ -23,7 +24,9 @@ cell = Cell("middle", 1, "cluttered", "constant", 0.08)
 cells = [cell, Cell("middle", 1, "cluttered", "disturbed", 0.08),
          Cell("middle", 1, "cluttered", "varying", (0.06, 0.1))]
 methods = ["dbpf", "dbpf-no-rs", "dbpf-no-vm"]
-lc = dataclasses.replace(loop.LoopConfig.quality("fast"), max_time=0.2, chunk_ticks=2)
+# the controller two episodes at a time (LoopConfig.controller_group, as the GPU sweeps run it; None runs the same
+# program with one group)
+lc = dataclasses.replace(loop.LoopConfig.quality("fast"), max_time=0.2, chunk_ticks=2, controller_group=2)
 ep = loop.Episodes(cell, "mjx", lc)
 keys, sharding, B_pad = loop_mjx._keys_and_sharding([0, 1, 2], None)
 init, chunk = loop_mjx._fns(ep, False)
@@ -31,23 +34,15 @@ abl, dyn = loop_mjx.episode_args(ep, methods, cells, B_pad)
 state = jax.eval_shape(init, keys, dyn)
 scalar = jax.ShapeDtypeStruct((), jnp.int32)
 sh = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), t)
-lowered = chunk.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trace: its out_info, its text
 same_as_state = lambda out: jax.tree_util.tree_all(jax.tree_util.tree_map(
     lambda a, b: a.shape == b.shape and a.dtype == b.dtype, out, state))
+lowered = chunk.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trace: its out_info, its text
 same = same_as_state(lowered.out_info[0][2])
 text = lowered.as_text()
-# the controller two episodes at a time (LoopConfig.controller_group): the same state out, over the same mesh
-ep2 = loop.Episodes(cell, "mjx", dataclasses.replace(lc, controller_group=2))
-_, chunk2 = loop_mjx._fns(ep2, False)
-lowered2 = chunk2.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trace: its out_info, its text
-same2 = same_as_state(lowered2.out_info[0][2])
-text2 = lowered2.as_text()
-print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same), same2=bool(same2),
-                      whiles=text.count("stablehlo.while"), whiles2=text2.count("stablehlo.while"),
-                      split2=text2.count('sdy.sharding<@mesh, [{{"ep"}}') + text2.count("devices=[2"),
+print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same),
+                      split=text.count('sdy.sharding<@mesh, [{{"ep"}}') + text.count("devices=[2"),
                       motion=np.asarray(dyn[0]).tolist(), vm=np.asarray(abl.vm).tolist(),
                       rs=np.asarray(abl.rs).tolist(), speed=np.asarray(dyn[1]).tolist(),
-                      split=text.count('sdy.sharding<@mesh, [{{"ep"}}') + text.count("devices=[2"),
                       n_args=len(jax.tree_util.tree_leaves((state, abl, dyn))))))
 """
 
@@ -67,6 +62,3 @@ def test_chunk_traces_with_per_episode_arguments_and_shards_over_two_devices(tmp
     assert r["vm"] == [1.0, 1.0, 0.0, 0.0] and r["rs"] == [1.0, 0.0, 1.0, 1.0]
     assert abs(r["speed"][2][0] - 0.06) < 1e-6 and abs(r["speed"][2][1] - 0.10) < 1e-6
     assert r["split"] >= r["n_args"]  # every per-episode input is split over the two devices along "ep"
-    # with controller_group=2 the 4 episodes' controller runs as a scan of two groups (more while loops), and the
-    # chunk keeps the state's shapes and its split over the two devices
-    assert r["same2"] and r["whiles2"] > r["whiles"] and r["split2"] >= r["n_args"]
