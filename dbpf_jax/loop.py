@@ -18,6 +18,7 @@ import functools
 import json
 import logging
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -443,7 +444,9 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         key = (be, model_key(cell))
         if key not in cache:
             cache.clear()
+            t0 = time.perf_counter()
             cache[key] = Episodes(cell, be, lc)
+            log.info("scene %s (%s): built in %.1f s", model_key(cell), be, time.perf_counter() - t0)
         return cache[key]
 
     def run_batch(cells, methods, seeds):

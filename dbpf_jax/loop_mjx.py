@@ -18,6 +18,7 @@ The episode batch is padded to a multiple of the local device count and sharded 
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from typing import NamedTuple
@@ -31,6 +32,8 @@ from jax.sharding import PartitionSpec as P
 from dbpf_jax import agent, sensors, sim, task
 from dbpf_jax.loop import Episodes, grouped_vmap
 from dbpf_jax.sweep import TrialResult
+
+log = logging.getLogger(__name__)
 
 DEPTH_KEY_OFFSET = 100000  # fold_in offset of the depth-noise keys (as run_cpu)
 MEMORY_FRACTION = 0.8  # of each device's memory limit a compiled chunk may plan to use
@@ -288,7 +291,14 @@ def compiled_chunk(ep: Episodes, B_pad: int, record: bool = False, devices=None)
         state = jax.tree_util.tree_map(lambda x: spec(x, sharding), jax.eval_shape(init, keys, dyn))
         scalar = jax.ShapeDtypeStruct((), jnp.int32, sharding=rep)
         args = jax.tree_util.tree_map(lambda x: spec(x, sharding), (abl, dyn))
-        cache[key] = chunk.lower((scalar, scalar, state), *args).compile()
+        t0 = time.perf_counter()
+        lowered = chunk.lower((scalar, scalar, state), *args)
+        t1 = time.perf_counter()
+        cache[key] = lowered.compile()
+        ep.__dict__.setdefault("compile_timing", {})[key] = dict(lower_s=t1 - t0, compile_s=time.perf_counter() - t1)
+        log.info("MJX chunk program of %d episodes%s on %d device(s): traced and lowered in %.1f s, compiled in "
+                 "%.1f s (XLA, or the JAX cache)", B_pad, " with the trace" if record else "", len(devices), t1 - t0,
+                 ep.compile_timing[key]["compile_s"])
     return cache[key]
 
 

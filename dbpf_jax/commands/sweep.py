@@ -67,6 +67,7 @@ def main(args) -> int:
     handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s"))
     logging.getLogger("dbpf_jax").addHandler(handler)
     logging.getLogger("dbpf_jax").setLevel(logging.INFO)
+    logging.getLogger("dbpf_jax").propagate = False  # once: a root handler (set up by an import) printed each twice
 
     from dbpf_jax.experiments import load_config
 
