@@ -127,14 +127,15 @@ OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 # EXTRA_XLA_FLAGS appends to XLA's flags (e.g. "--xla_gpu_enable_command_buffer=" turns XLA's CUDA graphs off, to
 # see whether the MPPI step's launches are what its p99 is made of; mppi.py records XLA_FLAGS in its JSON)
-# XLA_DUMP=1: XLA dumps the loop's chunk program (module jit_chunk) as compiled; on exit its optimized HLO text
+# XLA_DUMP=1: XLA dumps the loop's chunk program (module jit_chunk; XLA_DUMP_MODULES: another regex, e.g. "jit_.*"
+# for loop_profile's parts) as compiled; on exit its optimized HLO text
 # (each fusion's name, op_name and source line) and memory-usage report go to $OUT/xla_dump_chunk.tgz, the rest of
 # the dump (the LLVM IR and PTX, large) dropped. An XLA "Very slow compile" of `input_reduce_fusion.N` names a fusion
 # of that text (on 2026-12-24 the grid's processes spent ~2 min each on one reduction fusion, the 8,192 run > 8 min)
 export MUJOCO_GL=egl PYTHONUNBUFFERED=1 XLA_FLAGS="--xla_gpu_triton_gemm_any=true ${EXTRA_XLA_FLAGS:-}"
 if [ -n "${XLA_DUMP:-}" ]; then
   rm -rf /tmp/xla_dump
-  XLA_FLAGS="$XLA_FLAGS --xla_dump_to=/tmp/xla_dump --xla_dump_hlo_as_text --xla_dump_hlo_module_re=jit_chunk"
+  XLA_FLAGS="$XLA_FLAGS --xla_dump_to=/tmp/xla_dump --xla_dump_hlo_as_text --xla_dump_hlo_module_re=${XLA_DUMP_MODULES:-jit_chunk}"
 fi
 cache_home=$HOME/.cache  # Warp keeps its kernel cache in $cache_home/warp
 if [ -f .warpcache/warp_cache.tar.xz ] && [ ! -e /tmp/.dbpf_warpcache ]; then  # once a machine (see the cache stage)
@@ -277,10 +278,14 @@ for stage in "$@"; do
     profile)  # the parts of one tick apart, then the whole loop's chunk at LOOP_BATCHES episodes
       # (rows go to $OUT/profile.log as they are measured, so a call cut by its time limit keeps them); PROFILE_TRACE=1
       # also traces the controller and the env step per XLA op (loop_profile.py --trace: busy share, top ops by source)
-      python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" ${PROFILE_TRACE:+--trace} --out "$OUT" \
+      # PROFILE_BATCH=8192 PROFILE_GROUP=512: the parts at that batch, the controller and the ray cast in the loop's
+      # live groups (each part's compile time and memory plan there); LOOP_BATCHES=none skips closed_loop.py
+      python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" ${PROFILE_TRACE:+--trace} \
+        ${PROFILE_BATCH:+--batch $PROFILE_BATCH} ${PROFILE_GROUP:+--controller-group $PROFILE_GROUP} --out "$OUT" \
         > "$OUT/profile.log" 2>&1
-      python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} --chunks 2 \
-        --out "$OUT" >> "$OUT/profile.log" 2>&1
+      [ "${LOOP_BATCHES:-}" = none ] \
+        || python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches ${LOOP_BATCHES:-100 400} \
+          --chunks 2 --out "$OUT" >> "$OUT/profile.log" 2>&1
       grep -E '^\{|Error' "$OUT/profile.log" | tail -12 ;;
     loopvar)  # closed_loop.py --full at each of LOOP_VARIANTS (default "base"; benchmarks/_variants.py),
       # one process each, one after the other, at VARIANT_BATCHES episodes (default 1024; 200 ticks), all in
