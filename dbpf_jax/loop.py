@@ -21,6 +21,7 @@ import math
 import time
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 
@@ -208,6 +209,22 @@ def group_layout(B: int, group: int | None) -> tuple[int, int]:
     return S, math.ceil(B / S)
 
 
+def trace_once(f, *args):
+    """(g, out_shapes): f traced once, at args (arrays or ShapeDtypeStructs), into a jaxpr; g(*args) evaluates that
+    jaxpr (binds its equations again, without running f's Python), and out_shapes are f's outputs as
+    ShapeDtypeStructs. For a `lax.cond` whose other branch needs f's output shapes: jax.eval_shape and then the
+    branch would trace f twice (on this CPU the controller step's lowering 6.7 -> 16.1 s in live groups). Values f
+    closes over, tracers of an enclosing trace included, stay closed over."""
+    closed, shapes = jax.make_jaxpr(f, return_shape=True)(*args)
+    run = jax.extend.core.jaxpr_as_fun(closed)
+    tree = jax.tree_util.tree_structure(shapes)
+
+    def g(*a):
+        return jax.tree_util.tree_unflatten(tree, run(*jax.tree_util.tree_leaves(a)))
+
+    return g, shapes
+
+
 def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
     """`jax.vmap(f, in_axes)` that runs at most `group` elements of the batch at once: the batch (B > group) is
     cut into S = ceil(B / group) groups of ceil(B / S) and a `lax.scan` runs them one after the other, so f's
@@ -288,11 +305,11 @@ def grouped_vmap(f, group: int | None, in_axes=0, live: bool = False):
 
         group_args = [jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((G, *x.shape[1:]), x.dtype), args[i])
                       for i in mapped]
-        shapes = jax.eval_shape(lambda xs: vf(*with_mapped(args, mapped, xs)), group_args)
+        f_group, shapes = trace_once(lambda xs: vf(*with_mapped(args, mapped, xs)), group_args)
         zeros = lambda: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)  # noqa: E731
 
         def one(_, s):
-            return None, jax.lax.cond(runs[s], lambda: vf(*with_mapped(args, mapped, take(s))), zeros)
+            return None, jax.lax.cond(runs[s], lambda: f_group(take(s)), zeros)
 
         _, ys = jax.lax.scan(one, None, jnp.arange(S))  # (S, G, ...) a leaf
         return jax.tree_util.tree_map(

@@ -30,7 +30,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from dbpf_jax import agent, sensors, sim, task
-from dbpf_jax.loop import Episodes, grouped_vmap
+from dbpf_jax.loop import Episodes, grouped_vmap, trace_once
 from dbpf_jax.sweep import TrialResult
 
 log = logging.getLogger(__name__)
@@ -203,13 +203,14 @@ def _make_fns(ep: Episodes, record: bool):
         """`chunk_ticks` ticks of the batch; carry = (k, n_run, batched state); abl and dyn = (motion, speed)
         per episode, so the ablations of Table I and cells differing in motion share one batch."""
 
-        ys_shape = jax.eval_shape(lambda c: v_tick(jnp.int32(0), c, abl, dyn)[1], carry[2])
+        # the tick traced once (trace_once): the skipped branch's zero rows need its output shapes
+        tick, (_, ys_shape) = trace_once(lambda k, c: v_tick(k, c, abl, dyn), carry[0], carry[2])
         no_ys = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), ys_shape)
 
         def body(cr, _):
             k, n_run, c = cr
             active = (k < n_ticks) & ~all_done(c)  # () shared by the batch: a real branch
-            c, ys = jax.lax.cond(active, lambda c: v_tick(k, c, abl, dyn), lambda c: (c, no_ys), c)
+            c, ys = jax.lax.cond(active, lambda c: tick(k, c), lambda c: (c, no_ys), c)
             return (k + 1, n_run + active.astype(jnp.int32), c), ((active, *ys) if record else None)
 
         return jax.lax.scan(body, carry, None, length=chunk_ticks)

@@ -161,3 +161,28 @@ def test_grouped_vmap_and_loop_config_refuse_a_bad_group():
             loop.LoopConfig(controller_group=bad)
     with pytest.raises(ValueError, match="in_axes: allowed 0 or None per argument"):
         loop.grouped_vmap(f, 2, in_axes=(0, 1, None))(a, b, True)
+
+
+def test_trace_once_runs_the_python_once_and_gives_the_same_outputs():
+    """loop.trace_once inside a jit, with an enclosing tracer closed over: f's Python runs once; the replayed jaxpr
+    gives f's outputs (NumPy reference), and its output shapes make the other branch's zeros."""
+    calls = []
+
+    def outer(x, y, flag):
+        def f(a):
+            calls.append(1)
+            return {"s": jnp.sin(a) * y, "m": jnp.max(a, axis=-1)}  # y: the enclosing jit's tracer
+
+        g, shapes = loop.trace_once(f, x)
+        zeros = lambda: jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+        return jax.lax.cond(flag, lambda: g(x), zeros)
+
+    x = np.linspace(-1.0, 2.0, 12, dtype=np.float32).reshape(3, 4)
+    y = np.float32(1.5)
+    run = jax.jit(outer)
+    out = run(x, y, True)
+    assert len(calls) == 1  # traced once: the cond's branch replays the jaxpr
+    np.testing.assert_allclose(np.asarray(out["s"]), np.sin(x) * y, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(out["m"]), x.max(axis=-1))
+    off = run(x, y, False)
+    assert np.all(np.asarray(off["s"]) == 0) and np.all(np.asarray(off["m"]) == 0) and off["m"].shape == (3,)
