@@ -216,7 +216,8 @@ def trace_once(f, *args):
     branch would trace f twice (on this CPU the controller step's lowering 6.7 -> 16.1 s in live groups). Values f
     closes over, tracers of an enclosing trace included, stay closed over."""
     closed, shapes = jax.make_jaxpr(f, return_shape=True)(*args)
-    run = jax.extend.core.jaxpr_as_fun(closed)
+    as_fun = getattr(jax.extend.core, "jaxpr_as_fun", None) or jax.core.jaxpr_as_fun  # the public one where present
+    run = as_fun(closed)
     tree = jax.tree_util.tree_structure(shapes)
 
     def g(*a):
