@@ -202,7 +202,8 @@ sweep() {  # name db-stem [extra sweep args]; SHARDS=N runs N sweep processes on
   local n=${SHARDS:-1} i tag
   for ((i = 0; i < n; i++)); do
     tag=$([ "$n" -gt 1 ] && echo "[shard $i/$n] ")
-    { XLA_PYTHON_CLIENT_PREALLOCATE=${PREALLOCATE:-$([ "$n" -gt 1 ] && echo false || echo true)} \
+    { env XLA_PYTHON_CLIENT_PREALLOCATE=${PREALLOCATE:-$([ "$n" -gt 1 ] && echo false || echo true)} \
+      ${MEM_FRACTION:+XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION} \
       /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
         --no-progress --mjx-impl "$(mjx_impl)" ${MAX_TRIALS:+--max-trials $MAX_TRIALS} \
         $([ "$n" -gt 1 ] && echo "--shard $i/$n") "$@" \
@@ -340,7 +341,9 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       # "none": the whole batch) runs each process's controller that many episodes at a time: on 2026-12-24 an
       # H200's ten processes "1 3 6" without it filled the card (142 GB; 6.6-11.0 GB a process) and two of them
       # died out of memory at 254 s; at 1,024 episodes groups of 256 took the loop's peak from 22.6 to 5.8 GB for
-      # 6.6 % of its rate
+      # 6.6 % of its rate. GRID_MEM_FRACTION=F caps each process at F of the card (XLA_PYTHON_CLIENT_MEM_FRACTION;
+      # the memory fit then plans each batch within it): on 2026-12-24 11:44 the ten processes held 91,044 MB of an
+      # H200 at the peak (JAX's own count 2.2-2.9 GB a process), more than an H100 has; there, e.g. 0.085 (6.8 GB)
       mkdir -p "$OUT/grid" && : > "$OUT/grid/grid.log"
       shards=${GRID_SHARDS:-1 2 3}
       read -r s1 s2 s3 <<< "$shards"
@@ -351,9 +354,9 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       sampler=$!
       t0=$(date +%s.%N)
       {
-        PREALLOCATE=false SHARDS=$s1 sweep table1 grid/table1 $group ${SWEEP_ARGS:-} &
-        PREALLOCATE=false SHARDS=$s2 sweep "${TABLE2_CONFIG:-table2}" grid/table2 --methods dbpf $group ${SWEEP_ARGS:-} &
-        PREALLOCATE=false SHARDS=$s3 sweep table3 grid/table3 $group ${SWEEP_ARGS:-} &
+        PREALLOCATE=false MEM_FRACTION=${GRID_MEM_FRACTION:-} SHARDS=$s1 sweep table1 grid/table1 $group ${SWEEP_ARGS:-} &
+        PREALLOCATE=false MEM_FRACTION=${GRID_MEM_FRACTION:-} SHARDS=$s2 sweep "${TABLE2_CONFIG:-table2}" grid/table2 --methods dbpf $group ${SWEEP_ARGS:-} &
+        PREALLOCATE=false MEM_FRACTION=${GRID_MEM_FRACTION:-} SHARDS=$s3 sweep table3 grid/table3 $group ${SWEEP_ARGS:-} &
         wait
       } >> "$OUT/grid/grid.log" 2>&1 &
       runner=$!
