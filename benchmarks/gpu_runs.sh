@@ -347,16 +347,16 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       mkdir -p "$OUT/grid" && : > "$OUT/grid/grid.log"
       shards=${GRID_SHARDS:-1 2 3}
       read -r s1 s2 s3 <<< "$shards"
-      group=${GRID_GROUP:-128}
+      group=${GRID_GROUP:-128} mem=${GRID_MEM_FRACTION:-}
       [ "$group" = none ] && group="" || group="--controller-group $group"
       ( while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits; sleep 1; done ) \
         > /tmp/grid_mem.txt 2>/dev/null &
       sampler=$!
       t0=$(date +%s.%N)
       {
-        PREALLOCATE=false MEM_FRACTION=${GRID_MEM_FRACTION:-} SHARDS=$s1 sweep table1 grid/table1 $group ${SWEEP_ARGS:-} &
-        PREALLOCATE=false MEM_FRACTION=${GRID_MEM_FRACTION:-} SHARDS=$s2 sweep "${TABLE2_CONFIG:-table2}" grid/table2 --methods dbpf $group ${SWEEP_ARGS:-} &
-        PREALLOCATE=false MEM_FRACTION=${GRID_MEM_FRACTION:-} SHARDS=$s3 sweep table3 grid/table3 $group ${SWEEP_ARGS:-} &
+        PREALLOCATE=false MEM_FRACTION=$mem SHARDS=$s1 sweep table1 grid/table1 $group ${SWEEP_ARGS:-} &
+        PREALLOCATE=false MEM_FRACTION=$mem SHARDS=$s2 sweep "${TABLE2_CONFIG:-table2}" grid/table2 --methods dbpf $group ${SWEEP_ARGS:-} &
+        PREALLOCATE=false MEM_FRACTION=$mem SHARDS=$s3 sweep table3 grid/table3 $group ${SWEEP_ARGS:-} &
         wait
       } >> "$OUT/grid/grid.log" 2>&1 &
       runner=$!

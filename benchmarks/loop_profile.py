@@ -59,9 +59,9 @@ def planned_memory(f, *args) -> dict:
 
 
 def batched(f, in_axes, group: int | None):
-    """The part over the batch as the loop runs it: with group None, jit(vmap(f)); with a group, the loop's
-    `grouped_vmap(f, group, live=True)` (`loop_mjx`'s controller step and ray cast), called as f(live, *args) with
-    the live mask an argument (all live here: every group runs)."""
+    """The controller step over the batch as the loop runs it: with group None, jit(vmap(f)); with a group, the
+    loop's `grouped_vmap(f, group, live=True)`, called as f(live, *args) with the live mask an argument (all live
+    here: every group runs). The ray cast's grouped form is built in `profile` (on the geom poses, as loop_mjx)."""
     if group is None:
         return jax.jit(jax.vmap(f, in_axes=in_axes))
     return jax.jit(loop.grouped_vmap(f, group, in_axes=in_axes, live=True))
