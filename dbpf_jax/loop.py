@@ -213,8 +213,9 @@ def trace_once(f, *args):
     """(g, out_shapes): f traced once, at args (arrays or ShapeDtypeStructs), into a jaxpr; g(*args) evaluates that
     jaxpr (binds its equations again, without running f's Python), and out_shapes are f's outputs as
     ShapeDtypeStructs. For a `lax.cond` whose other branch needs f's output shapes: jax.eval_shape and then the
-    branch would trace f twice (on this CPU the controller step's lowering 6.7 -> 16.1 s in live groups). Values f
-    closes over, tracers of an enclosing trace included, stay closed over."""
+    branch would trace f twice (the controller step in live groups, lowered on this CPU: 16.1 s that way, 9.3 s
+    traced once, 6.7 s as a plain vmap). Values f closes over, tracers of an enclosing trace included, stay closed
+    over."""
     closed, shapes = jax.make_jaxpr(f, return_shape=True)(*args)
     as_fun = getattr(jax.extend.core, "jaxpr_as_fun", None) or jax.core.jaxpr_as_fun  # the public one where present
     run = as_fun(closed)
