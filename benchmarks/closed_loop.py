@@ -58,7 +58,7 @@ def _device_peak_mb():
 def bench(ep: loop.Episodes, batches, chunks: int) -> list[dict]:
     rows = []
     for B in batches:
-        carry, _, B_pad, (abl, dyn) = loop_mjx.initial_carry(ep, list(range(B)))
+        carry, B_pad, (abl, dyn) = loop_mjx.initial_carry(ep, list(range(B)))
         jax.block_until_ready(carry)
         t0 = time.perf_counter()
         compiled = loop_mjx.compiled_chunk(ep, B_pad)  # the executable run_mjx runs (the memory fit's)

@@ -258,9 +258,14 @@ def _shardings(devices) -> tuple[NamedSharding, NamedSharding, int]:
     return NamedSharding(mesh, P("ep")), NamedSharding(mesh, P()), len(devices)
 
 
+def _padded(n: int, n_dev: int) -> int:
+    """A batch of n episodes padded to a multiple of the device count."""
+    return math.ceil(n / n_dev) * n_dev
+
+
 def _keys_and_sharding(seeds, devices):
     sharding, _, n_dev = _shardings(devices)
-    B_pad = math.ceil(len(seeds) / n_dev) * n_dev
+    B_pad = _padded(len(seeds), n_dev)
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds + [seeds[-1]] * (B_pad - len(seeds))])  # (B_pad, 2)
     return keys, sharding, B_pad
 
@@ -296,10 +301,9 @@ def compiled_chunk(ep: Episodes, B_pad: int, record: bool = False, devices=None)
         lowered = chunk.lower((scalar, scalar, state), *args)
         t1 = time.perf_counter()
         cache[key] = lowered.compile()
-        ep.__dict__.setdefault("compile_timing", {})[key] = dict(lower_s=t1 - t0, compile_s=time.perf_counter() - t1)
         log.info("MJX chunk program of %d episodes%s on %d device(s): traced and lowered in %.1f s, compiled in "
                  "%.1f s (XLA, or the JAX cache)", B_pad, " with the trace" if record else "", len(devices), t1 - t0,
-                 ep.compile_timing[key]["compile_s"])
+                 time.perf_counter() - t1)
     return cache[key]
 
 
@@ -307,8 +311,7 @@ def chunk_memory(ep: Episodes, batch: int, record: bool = False, devices=None) -
     """Bytes per device the compiled chunk program of `batch` episodes plans to use (XLA's memory analysis:
     arguments + outputs - donated aliases + temporaries), None where XLA gives no analysis. Compiles the
     program (`compiled_chunk`, kept for the run) but allocates nothing."""
-    n_dev = _shardings(devices)[2]
-    B_pad = math.ceil(batch / n_dev) * n_dev
+    B_pad = _padded(batch, _shardings(devices)[2])
     m = compiled_chunk(ep, B_pad, record, devices).memory_analysis()
     if m is None:
         return None
@@ -323,7 +326,7 @@ def fit_batch(ep: Episodes, want: int, record: bool = False, devices=None) -> tu
     GPU 2026-12-24, ~70 s more)."""
     n_dev = len(devices or jax.devices())
     limit = device_memory_limit(devices)
-    batch = max(n_dev, math.ceil(want / n_dev) * n_dev)
+    batch = max(n_dev, _padded(want, n_dev))
     if limit is None:
         return want, None
     budget, seen = MEMORY_FRACTION * limit, []
@@ -343,19 +346,19 @@ def fit_batch(ep: Episodes, want: int, record: bool = False, devices=None) -> tu
 
 def initial_carry(ep: Episodes, seeds, record: bool = False, devices=None, methods="dbpf", cells=None):
     """The first carry (k, n_run, batched state) of len(seeds) episodes, padded to a multiple of the device count
-    and sharded over the devices (default: all local ones), the jitted chunk program and its per-episode
-    arguments: (carry, chunk, B_pad, (abl, dyn)); see `episode_args` for methods and cells."""
+    and sharded over the devices (default: all local ones), and its per-episode arguments: (carry, B_pad, (abl,
+    dyn)); see `episode_args` for methods and cells. `compiled_chunk(ep, B_pad, record, devices)` runs it."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds: allowed a non-empty list of integers; got []")
     keys, sharding, B_pad = _keys_and_sharding(seeds, devices)
-    init, chunk = _fns(ep, record)
+    init, _ = _fns(ep, record)
     if isinstance(methods, str):
         methods = [methods] * len(seeds)
     abl, dyn = jax.device_put(episode_args(ep, methods, cells, B_pad), sharding)
     state = jax.device_put(init(jax.device_put(keys, sharding), dyn), sharding)
     k, n_run = jax.device_put((jnp.int32(0), jnp.int32(0)), _shardings(devices)[1])  # two buffers: donated
-    return (k, n_run, state), chunk, B_pad, (abl, dyn)
+    return (k, n_run, state), B_pad, (abl, dyn)
 
 
 def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
@@ -403,7 +406,7 @@ def run_mjx(ep: Episodes, method, seeds, record: bool = False, devices=None,
         return results, trace
     B = len(seeds)
     t0 = time.perf_counter()
-    carry, _, B_pad, (abl, dyn) = initial_carry(ep, seeds, record, devices, methods, cells)
+    carry, B_pad, (abl, dyn) = initial_carry(ep, seeds, record, devices, methods, cells)
     chunk = compiled_chunk(ep, B_pad, record, devices)  # the memory fit's executable: no compile here
     jax.block_until_ready(carry)
     ep.timing = dict(setup_s=time.perf_counter() - t0, chunk_s=[])  # wall times of this batch's parts
