@@ -89,6 +89,18 @@ def model_key(cell: Cell) -> str:
     return json.dumps([cell.bin, cell.objects, cell.arrangement])
 
 
+def episode_keys(seeds) -> jax.Array:
+    """(B, 2) the key jax.random.PRNGKey(s) of each seed, made in one call: one PRNGKey call a seed and their
+    stack took 64 s for 8,192 seeds on the CPU (a sweep's seeds, SweepConfig.trial_seed, lie in [0, 2^31))."""
+    s = np.asarray([int(x) for x in seeds], dtype=np.int64)
+    if s.size and 0 <= s.min() and s.max() < 2**31:
+        return _keys_of(jnp.asarray(s, jnp.int32))
+    return jnp.stack([jax.random.PRNGKey(int(x)) for x in s])  # other seeds: as PRNGKey takes a Python int
+
+
+_keys_of = jax.jit(jax.vmap(jax.random.PRNGKey))
+
+
 def motion_arrays(cell: Cell) -> tuple[jax.Array, jax.Array]:
     """The motion code () int32 and speed (2,) (min, max) of a cell, as sim.Params holds them."""
     return sim.motion_arrays(cell.motion, cell.speed)
@@ -347,7 +359,7 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
 
     cfg = ep.cfg.agent
     c_init, c_step, abl = ep.controller(method)  # DBPF, an ablation, or a baseline
-    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    keys = episode_keys(seeds)
     k_env, k_ctrl, k_sens = (jnp.stack(k) for k in zip(*[jax.random.split(k, 3) for k in keys]))
     state = ep.env.reset_batch(k_env)
     obs = ep.env.observe_batch(state)

@@ -30,7 +30,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from dbpf_jax import agent, sensors, sim, task
-from dbpf_jax.loop import Episodes, grouped_vmap, trace_once
+from dbpf_jax.loop import Episodes, episode_keys, grouped_vmap, trace_once
 from dbpf_jax.sweep import TrialResult
 
 log = logging.getLogger(__name__)
@@ -240,14 +240,24 @@ def episode_args(ep: Episodes, methods, cells, B_pad: int):
     cells = [ep.cell] * len(methods) if cells is None else list(cells)
     if len(cells) != len(methods):
         raise ValueError(f"cells: allowed one per episode ({len(methods)}); got {len(cells)}")
-    for c in cells:
+    for c in dict.fromkeys(cells):
         if model_key(c) != model_key(ep.cell):
             raise ValueError(f"cells: allowed cells with the scene {model_key(ep.cell)}; got {model_key(c)}")
     pad = lambda xs: list(xs) + [xs[-1]] * (B_pad - len(xs))  # noqa: E731
-    abls = [task.Ablation.for_method(m) for m in pad(methods)]
-    abl = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *abls)
-    dyns = [motion_arrays(c) for c in pad(cells)]
-    return abl, (jnp.stack([d[0] for d in dyns]), jnp.stack([d[1] for d in dyns]))
+    # each distinct method and motion built once and indexed per episode: one small array an episode and their
+    # stack took seconds to minutes at 8,192 episodes (the initial carry's 220 s on an H200, 2026-12-24)
+    abl = _gathered(pad(methods), task.Ablation.for_method)
+    motion, speed = _gathered(pad(cells), motion_arrays)
+    return abl, (motion, speed)
+
+
+def _gathered(items, make):
+    """make(item) of each of the list items as one batched pytree (leading axis len(items)), make called once a
+    distinct item."""
+    at = {x: i for i, x in enumerate(dict.fromkeys(items))}
+    distinct, index = list(at), np.array([at[x] for x in items])
+    rows = jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(v) for v in x]), *[make(x) for x in distinct])
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a[index]), rows)
 
 
 def _shardings(devices) -> tuple[NamedSharding, NamedSharding, int]:
@@ -266,7 +276,7 @@ def _padded(n: int, n_dev: int) -> int:
 def _keys_and_sharding(seeds, devices):
     sharding, _, n_dev = _shardings(devices)
     B_pad = _padded(len(seeds), n_dev)
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds + [seeds[-1]] * (B_pad - len(seeds))])  # (B_pad, 2)
+    keys = episode_keys(seeds + [seeds[-1]] * (B_pad - len(seeds)))  # (B_pad, 2)
     return keys, sharding, B_pad
 
 

@@ -1,8 +1,15 @@
 """End to end on the CPU: `dbpf sweep` of a tiny config with the full DBPF controller really picks."""
 
+import dataclasses
 import sqlite3
+import types
 
+import jax
+import numpy as np
+
+from dbpf_jax import loop
 from dbpf_jax.cli import main as dbpf
+from dbpf_jax.experiments import Cell
 
 
 def test_tiny_sweep_really_picks(tmp_path):
@@ -94,3 +101,31 @@ def test_log_to_stderr_prints_each_line_once(capsys):
         root.setLevel(before[1])
         root.propagate = before[2]
     assert err.count("dbpf_jax.loop_mjx: chunk program compiled in 1.5 s") == 1
+
+
+def test_episode_keys_are_prngkeys_of_the_seeds():
+    """loop.episode_keys makes all keys in one call; each is jax.random.PRNGKey of its seed, inside the sweep's
+    seed range [0, 2^31) and outside it (negative and wider seeds go one PRNGKey call each)."""
+    for seeds in ([0, 1, 7, 2**31 - 1, 123456789], [5, -3, 2**31 + 5]):
+        ref = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
+        got = loop.episode_keys(seeds)
+        assert got.dtype == ref.dtype and np.array_equal(np.asarray(got), ref)
+
+
+def test_episode_args_gathered_as_built_one_by_one():
+    """loop_mjx.episode_args builds each distinct method and motion once and gathers them; the rows equal
+    task.Ablation.for_method and loop.motion_arrays of each episode, stacked, in order, padded with the last."""
+    from dbpf_jax import loop_mjx, task
+
+    cells = [Cell("middle", 1, "cluttered", m, s) for m, s in
+             [("constant", 0.08), ("varying", (0.05, 0.15)), ("constant", 0.08), ("static", 0.0)]]
+    methods = ["dbpf", "dbpf-no-vm", "dbpf-no-tam", "dbpf"]
+    ep = types.SimpleNamespace(cell=cells[0])
+    abl, (motion, speed) = loop_mjx.episode_args(ep, methods, cells, 6)
+    pad = lambda xs: xs + [xs[-1]] * 2  # noqa: E731
+    for f in dataclasses.fields(task.Ablation):
+        ref = np.stack([np.asarray(getattr(task.Ablation.for_method(m), f.name)) for m in pad(methods)])
+        assert np.array_equal(np.asarray(getattr(abl, f.name)), ref), f.name
+    ref = [loop.motion_arrays(c) for c in pad(cells)]
+    assert np.array_equal(np.asarray(motion), np.stack([np.asarray(r[0]) for r in ref]))
+    assert np.array_equal(np.asarray(speed), np.stack([np.asarray(r[1]) for r in ref]))
