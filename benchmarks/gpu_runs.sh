@@ -194,6 +194,16 @@ collect_json() {  # OUT_FILE JSON...: the JSON files as one list (a call returns
     "$out" "$@"
 }
 
+card_memory() {  # FILE: nvidia-smi's memory in use on the card (MiB), once a second into FILE, in the background
+  ( while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits; sleep 1; done ) > "$1" 2>/dev/null &
+  sampler=$!
+}
+
+card_peak() {  # FILE: the largest of card_memory's samples in FILE, or null where there are none (no nvidia-smi)
+  python3 -c 'import sys; u = [float(x) for x in open(sys.argv[1]).read().split() if x.replace(".", "").isdigit()]
+print(max(u) if u else "null")' "$1"
+}
+
 mjx_impl() {  # warp where warp-lang imports (the warp stage installs it), unless MJX_IMPL says otherwise
   if [ -n "${MJX_IMPL:-}" ]; then echo "$MJX_IMPL"
   elif python3 -c "import warp" 2>/dev/null; then echo warp
@@ -334,13 +344,21 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       # to $OUT/groups.log as measured: the GPU peak and rate of the controller in groups (LoopConfig.controller_group);
       # GROUP_CHUNKS=N times N chunks after the compiling one (closed_loop.py --chunks; default 4), GROUP_CHUNK_TICKS
       # their ticks (--chunk-ticks; default 50): the peak needs one chunk, so with little device time left 1 and 10;
-      # GROUP_VARIANT=NAME runs them under benchmarks/_variants.py's form NAME (closed_loop.py --variant)
+      # GROUP_VARIANT=NAME runs them under benchmarks/_variants.py's form NAME (closed_loop.py --variant). JAX's
+      # peak (device_peak_mb) leaves out MJX Warp's own allocations (its CUDA graphs): each run is also sampled by
+      # nvidia-smi, XLA's pool not preallocated (on 2026-12-24 15:52 the preallocated pool, 111,355 MiB, was all
+      # nvidia-smi showed), and its card peak goes to groups.log and $OUT/groups_card_peak.jsonl
       rm -rf /tmp/loop_groups
       for bg in ${GROUP_RUNS:-8192:512 1024:256 1024:none}; do
         b=${bg%%:*} g=${bg#*:}
-        python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches "$b" ${GROUP_CHUNKS:+--chunks $GROUP_CHUNKS} \
+        card_memory "/tmp/groups_mem_${b}_$g.txt"
+        XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" \
+          --batches "$b" ${GROUP_CHUNKS:+--chunks $GROUP_CHUNKS} \
           ${GROUP_CHUNK_TICKS:+--chunk-ticks $GROUP_CHUNK_TICKS} ${GROUP_VARIANT:+--variant $GROUP_VARIANT} \
           $([ "$g" != none ] && echo "--controller-group $g") --out "/tmp/loop_groups/${b}_$g" >> "$OUT/groups.log" 2>&1
+        kill $sampler 2>/dev/null
+        echo "{\"batch\": $b, \"controller_group\": \"$g\", \"card_peak_mb\": $(card_peak "/tmp/groups_mem_${b}_$g.txt")}" \
+          | tee -a "$OUT/groups_card_peak.jsonl" >> "$OUT/groups.log"
         collect_json "$OUT/loop_groups.json" /tmp/loop_groups/*/closed_loop.json
       done
       grep -E '^\{|Error' "$OUT/groups.log" | tail -12 ;;
@@ -362,9 +380,7 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       read -r s1 s2 s3 <<< "$shards"
       group=${GRID_GROUP:-128} mem=${GRID_MEM_FRACTION:-}
       [ "$group" = none ] && group="" || group="--controller-group $group"
-      ( while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits; sleep 1; done ) \
-        > /tmp/grid_mem.txt 2>/dev/null &
-      sampler=$!
+      card_memory /tmp/grid_mem.txt
       t0=$(date +%s.%N)
       {
         PREALLOCATE=false MEM_FRACTION=$mem SHARDS=$s1 sweep table1 grid/table1 $group ${SWEEP_ARGS:-} &
