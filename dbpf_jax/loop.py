@@ -92,10 +92,10 @@ def model_key(cell: Cell) -> str:
 def episode_keys(seeds) -> jax.Array:
     """(B, 2) the key jax.random.PRNGKey(s) of each seed, made in one call: one PRNGKey call a seed and their
     stack took 64 s for 8,192 seeds on the CPU (a sweep's seeds, SweepConfig.trial_seed, lie in [0, 2^31))."""
-    s = np.asarray([int(x) for x in seeds], dtype=np.int64)
-    if s.size and 0 <= s.min() and s.max() < 2**31:
+    s = [int(x) for x in seeds]
+    if s and all(0 <= x < 2**31 for x in s):
         return _keys_of(jnp.asarray(s, jnp.int32))
-    return jnp.stack([jax.random.PRNGKey(int(x)) for x in s])  # other seeds: as PRNGKey takes a Python int
+    return jnp.stack([jax.random.PRNGKey(x) for x in s])  # other seeds: as PRNGKey takes a Python int
 
 
 _keys_of = jax.jit(jax.vmap(jax.random.PRNGKey))
