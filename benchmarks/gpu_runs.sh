@@ -105,6 +105,10 @@
 # processes dead of GPU memory at their first chunk (Warp's CUDA graphs and the contexts are outside XLA's cap;
 # the card full at 81,064 MB): on an H100 run fewer grid processes. A fresh H200's install call with the compile
 # stage (six forms at 512 episodes) took 77 s.
+# On 2026-12-24 15:45 a fresh H200 (the mended contact check): the install call with `compile` 19.7 s; `warp groups`
+# at GROUP_RUNS="8192:512" GROUP_CHUNKS=2 390 s (220 s of it the initial carry's host work, mended after);
+# `GRID_SHARDS="1 3 6" grid` 379 s (the 3,800 trials, peak 62,470 MB, compile 102-108 s a process): the grid and the
+# 8,192 run fit one fresh machine's budget with room to spare.
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
