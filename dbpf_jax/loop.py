@@ -89,6 +89,21 @@ def model_key(cell: Cell) -> str:
     return json.dumps([cell.bin, cell.objects, cell.arrangement])
 
 
+def program_key(cell: Cell) -> str:
+    """Cells with equal keys run in one MJX batch with one compiled program: the cells of one scene (`model_key`)
+    and, where the neat objects keep their cluttered sizes (`scene.neat_keeps_sizes`), both arrangements of a bin
+    and object count: their models are the same, and the settled layouts they differ in enter the batch as each
+    episode's own (`loop_mjx.episode_layouts`)."""
+    if _arrangements_share_model(cell.bin, cell.objects):
+        return json.dumps([cell.bin, cell.objects])
+    return model_key(cell)
+
+
+@functools.lru_cache(maxsize=64)
+def _arrangements_share_model(bin, objects: int) -> bool:
+    return scene.neat_keeps_sizes(scenario_of(Cell(bin, objects, "neat", "static", 0.0), 1))
+
+
 def episode_keys(seeds) -> jax.Array:
     """(B, 2) the key jax.random.PRNGKey(s) of each seed, made in one call: one PRNGKey call a seed and their
     stack took 64 s for 8,192 seeds on the CPU (a sweep's seeds, SweepConfig.trial_seed, lie in [0, 2^31))."""
@@ -484,14 +499,15 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         return "cpu" if method in BASELINE_METHODS else backend
 
     def episodes(cell: Cell, be: str) -> Episodes:
-        # cells differing only in motion and speed share the scene (and on MJX the compiled programs); on the CPU
-        # use_cell rebuilds CpuEnv's jitted pieces, which read the params when first traced
-        key = (be, model_key(cell))
+        # cells differing only in motion and speed share the scene (and on MJX the compiled programs, as do the
+        # arrangements of one model: program_key); on the CPU use_cell rebuilds CpuEnv's jitted pieces, which read
+        # the params when first traced
+        key = (be, model_key(cell) if be == "cpu" else program_key(cell))
         if key not in cache:
             cache.clear()
             t0 = time.perf_counter()
             cache[key] = Episodes(cell, be, lc)
-            log.info("scene %s (%s): built in %.1f s", model_key(cell), be, time.perf_counter() - t0)
+            log.info("scene %s (%s): built in %.1f s", key[1], be, time.perf_counter() - t0)
         return cache[key]
 
     def run_batch(cells, methods, seeds):
@@ -512,10 +528,11 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         return out
 
     def group(cell: Cell, method: str):
-        """MJX: one batch for every cell of a scene and every DBPF variant (they share one program)."""
+        """MJX: one batch for every cell of a program (`program_key`) and every DBPF variant (they share one
+        program)."""
         if backend_of(method) == "cpu":
             return cell.key, method
-        return model_key(cell), "dbpf"
+        return program_key(cell), "dbpf"
 
     run_batch.group = group
     # what the episodes' outcomes depend on, for the sweep's check that a resumed run adds trials of the same

@@ -108,8 +108,8 @@ def _make_fns(ep: Episodes, record: bool):
     def with_dyn(dyn):
         return p0.replace(motion=dyn[0], speed=dyn[1])
 
-    def init_one(key, dyn, n_worlds):
-        p = with_dyn(dyn)
+    def init_one(key, dyn, layouts, n_worlds):
+        p = with_dyn(dyn).replace(layouts=layouts)  # the episode's arrangement's settled layouts
         k_env, k_ctrl, k_sens = jax.random.split(key, 3)
         es = sim.reset(p, k_env, n_worlds)
         q = sim.observe(p, es)["q"]
@@ -215,8 +215,8 @@ def _make_fns(ep: Episodes, record: bool):
 
         return jax.lax.scan(body, carry, None, length=chunk_ticks)
 
-    def init(keys, dyn):
-        return jax.vmap(lambda k, d: init_one(k, d, keys.shape[0]))(keys, dyn)
+    def init(keys, dyn, layouts):
+        return jax.vmap(lambda k, d, lay: init_one(k, d, lay, keys.shape[0]))(keys, dyn, layouts)
 
     return jax.jit(init), jax.jit(chunk, donate_argnums=0)
 
@@ -233,22 +233,57 @@ def episode_args(ep: Episodes, methods, cells, B_pad: int):
     (task.Ablation with (B_pad,) leaves) and dyn = (motion (B_pad,), speed (B_pad, 2)).
 
     methods: one name per episode (DBPF and its ablations); cells: None (ep.cell) or one per episode, each
-    sharing ep's scene (`loop.model_key`).
+    sharing ep's program (`loop.program_key`).
     """
-    from dbpf_jax.loop import model_key, motion_arrays
+    from dbpf_jax.loop import motion_arrays
 
-    cells = [ep.cell] * len(methods) if cells is None else list(cells)
-    if len(cells) != len(methods):
-        raise ValueError(f"cells: allowed one per episode ({len(methods)}); got {len(cells)}")
-    for c in dict.fromkeys(cells):
-        if model_key(c) != model_key(ep.cell):
-            raise ValueError(f"cells: allowed cells with the scene {model_key(ep.cell)}; got {model_key(c)}")
+    cells = _checked_cells(ep, cells, len(methods))
     pad = lambda xs: list(xs) + [xs[-1]] * (B_pad - len(xs))  # noqa: E731
     # each distinct method and motion built once and indexed per episode: one small array an episode and their
     # stack took seconds to minutes at 8,192 episodes (the initial carry's 220 s on an H200, 2026-12-24)
     abl = _gathered(pad(methods), task.Ablation.for_method)
     motion, speed = _gathered(pad(cells), motion_arrays)
     return abl, (motion, speed)
+
+
+def episode_layouts(ep: Episodes, cells, B_pad: int) -> jax.Array:
+    """(B_pad, L, nq) each episode's settled layouts, those of its cell's arrangement (padded with the last);
+    cells: None (ep.cell) or one per episode sharing ep's program (`loop.program_key`). A cell of another
+    arrangement is built as its own scene once (C MuJoCo settles its layouts), and its model must be ep's."""
+    cells = _checked_cells(ep, cells, B_pad if cells is None else len(cells))
+    cells = list(cells) + [cells[-1]] * (B_pad - len(cells))
+    return _gathered(cells, lambda c: _layouts_of(ep, c))
+
+
+def _layouts_of(ep: Episodes, cell) -> np.ndarray:
+    from dbpf_jax.loop import _scene, model_key, scenario_of
+
+    own = np.asarray(ep.env.params.layouts)
+    if model_key(cell) == model_key(ep.cell):
+        return own
+    sc = _scene(scenario_of(cell, ep.cfg.n_layouts))
+    if not _same_model(sc.model, ep.sc.model):
+        raise ValueError(f"cells: {model_key(cell)} builds a model other than {model_key(ep.cell)}'s; allowed "
+                         "cells of one model")
+    return np.asarray(sc.layouts, own.dtype)
+
+
+def _same_model(a, b) -> bool:
+    """Two MjModels with the same array fields, value for value."""
+    names = [n for n in dir(a) if not n.startswith("_") and isinstance(getattr(a, n), np.ndarray)]
+    return all(np.array_equal(getattr(a, n), getattr(b, n)) for n in names)
+
+
+def _checked_cells(ep: Episodes, cells, n: int) -> list:
+    from dbpf_jax.loop import program_key
+
+    cells = [ep.cell] * n if cells is None else list(cells)
+    if len(cells) != n:
+        raise ValueError(f"cells: allowed one per episode ({n}); got {len(cells)}")
+    for c in dict.fromkeys(cells):
+        if program_key(c) != program_key(ep.cell):
+            raise ValueError(f"cells: allowed cells of the program {program_key(ep.cell)}; got {program_key(c)}")
+    return cells
 
 
 def _gathered(items, make):
@@ -304,7 +339,9 @@ def compiled_chunk(ep: Episodes, B_pad: int, record: bool = False, devices=None)
         abl, dyn = episode_args(ep, ["dbpf"] * B_pad, None, B_pad)
         spec = lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh)  # noqa: E731
         keys = jax.ShapeDtypeStruct((B_pad, 2), jnp.uint32)
-        state = jax.tree_util.tree_map(lambda x: spec(x, sharding), jax.eval_shape(init, keys, dyn))
+        lay = ep.env.params.layouts
+        layouts = jax.ShapeDtypeStruct((B_pad, *lay.shape), lay.dtype)
+        state = jax.tree_util.tree_map(lambda x: spec(x, sharding), jax.eval_shape(init, keys, dyn, layouts))
         scalar = jax.ShapeDtypeStruct((), jnp.int32, sharding=rep)
         args = jax.tree_util.tree_map(lambda x: spec(x, sharding), (abl, dyn))
         t0 = time.perf_counter()
@@ -366,7 +403,8 @@ def initial_carry(ep: Episodes, seeds, record: bool = False, devices=None, metho
     if isinstance(methods, str):
         methods = [methods] * len(seeds)
     abl, dyn = jax.device_put(episode_args(ep, methods, cells, B_pad), sharding)
-    state = jax.device_put(init(jax.device_put(keys, sharding), dyn), sharding)
+    layouts = jax.device_put(episode_layouts(ep, cells, B_pad), sharding)
+    state = jax.device_put(init(jax.device_put(keys, sharding), dyn, layouts), sharding)
     k, n_run = jax.device_put((jnp.int32(0), jnp.int32(0)), _shardings(devices)[1])  # two buffers: donated
     return (k, n_run, state), B_pad, (abl, dyn)
 

@@ -347,6 +347,14 @@ def _neat_scale(objects: list[dict], inner: np.ndarray) -> float:
     return lo
 
 
+def neat_keeps_sizes(scenario: Scenario) -> bool:
+    """Whether `scenario`'s objects lie neatly in its bin at their drawn sizes (objects_fixed shrinks them where
+    they do not): then the neat and the cluttered arrangement build the same model and differ only in their
+    settled layouts."""
+    lo, hi = bins.bin_interior(scenario.bin_size)
+    return _neat_scale(draw_objects(scenario), (hi - lo)[:2]) >= 1.0
+
+
 def initial_object_poses(scenario: Scenario, objects: list[dict], layout: int) -> np.ndarray:
     """Object poses (n, 7) = (x, y, z, qw, qx, qy, qz) in the bin frame before settling.
 

@@ -1,7 +1,7 @@
 """The MJX closed-loop program traces and shards on the CPU without compiling (compiling it takes ~11 min here).
 
-In a child process with two host devices: the chunk program of a batch that mixes DBPF variants and motion
-profiles (per-episode arguments) keeps the state's shapes, and lowering it over a two-device mesh splits every
+In a child process with two host devices: the chunk program of a batch that mixes DBPF variants, motion
+profiles and arrangements of one model (per-episode arguments) keeps the state's shapes, and lowering it over a two-device mesh splits every
 per-episode input along the episode axis. The controller runs in groups of two (LoopConfig.controller_group, as the
 GPU sweeps run it); what the groups compute is tests/test_sweep_batching.py's (grouped_vmap against vmap).
 """
@@ -22,7 +22,7 @@ from dbpf_jax.experiments import Cell
 
 cell = Cell("middle", 1, "cluttered", "constant", 0.08)
 cells = [cell, Cell("middle", 1, "cluttered", "disturbed", 0.08),
-         Cell("middle", 1, "cluttered", "varying", (0.06, 0.1))]
+         Cell("middle", 1, "neat", "varying", (0.06, 0.1))]  # the other arrangement: the same model and program
 methods = ["dbpf", "dbpf-no-rs", "dbpf-no-vm"]
 # the controller two episodes at a time (LoopConfig.controller_group, as the GPU sweeps run it; None runs the same
 # program with one group)
@@ -31,7 +31,11 @@ ep = loop.Episodes(cell, "mjx", lc)
 keys, sharding, B_pad = loop_mjx._keys_and_sharding([0, 1, 2], None)
 init, chunk = loop_mjx._fns(ep, False)
 abl, dyn = loop_mjx.episode_args(ep, methods, cells, B_pad)
-state = jax.eval_shape(init, keys, dyn)
+layouts = loop_mjx.episode_layouts(ep, cells, B_pad)
+neat = loop.Episodes(cells[2], "mjx", lc).env.params.layouts
+layouts_ok = (np.array_equal(layouts[0], ep.env.params.layouts) and np.array_equal(layouts[2], neat)
+              and np.array_equal(layouts[3], neat) and not np.array_equal(neat, ep.env.params.layouts))
+state = jax.eval_shape(init, keys, dyn, layouts)
 scalar = jax.ShapeDtypeStruct((), jnp.int32)
 sh = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), t)
 same_as_state = lambda out: jax.tree_util.tree_all(jax.tree_util.tree_map(
@@ -39,7 +43,7 @@ same_as_state = lambda out: jax.tree_util.tree_all(jax.tree_util.tree_map(
 lowered = chunk.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trace: its out_info, its text
 same = same_as_state(lowered.out_info[0][2])
 text = lowered.as_text()
-print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same),
+print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same), layouts_ok=bool(layouts_ok),
                       split=text.count('sdy.sharding<@mesh, [{{"ep"}}') + text.count("devices=[2"),
                       motion=np.asarray(dyn[0]).tolist(), vm=np.asarray(abl.vm).tolist(),
                       rs=np.asarray(abl.rs).tolist(), speed=np.asarray(dyn[1]).tolist(),
@@ -56,6 +60,7 @@ def test_chunk_traces_with_per_episode_arguments_and_shards_over_two_devices(tmp
     r = json.loads(p.stdout.strip().splitlines()[-1])
     assert r["n_dev"] == 2 and r["B_pad"] == 4  # three episodes padded to a multiple of two devices
     assert r["same"]  # the chunk keeps the state's shapes and dtypes
+    assert r["layouts_ok"]  # each episode starts from its own arrangement's layouts (the neat one's are not ep's)
     from dbpf_jax import sim
 
     assert r["motion"] == [sim.MOTION_CODE[m] for m in ("constant", "disturbed", "varying", "varying")]
