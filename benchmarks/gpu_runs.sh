@@ -379,6 +379,9 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       # 6.6 % of its rate. GRID_MEM_FRACTION=F caps each process at F of the card (XLA_PYTHON_CLIENT_MEM_FRACTION;
       # the memory fit then plans each batch within it): on 2026-12-24 11:44 the ten processes held 91,044 MB of an
       # H200 at the peak (JAX's own count 2.2-2.9 GB a process), more than an H100 has; there, e.g. 0.085 (6.8 GB)
+      # Since 2026-12-24 17:00 (loop.program_key) table3 has three groups of 800 (a bin's neat and cluttered cells
+      # share one model and one program): "1 3 3" gives every group its own process (seven), where "1 3 6" gave
+      # ten; a shard with no group ends at once
       mkdir -p "$OUT/grid" && : > "$OUT/grid/grid.log"
       shards=${GRID_SHARDS:-1 2 3}
       read -r s1 s2 s3 <<< "$shards"
