@@ -18,6 +18,7 @@ The episode batch is padded to a multiple of the local device count and sharded 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -256,16 +257,21 @@ def episode_layouts(ep: Episodes, cells, B_pad: int) -> jax.Array:
 
 
 def _layouts_of(ep: Episodes, cell) -> np.ndarray:
+    """The settled layouts of cell's arrangement on ep's model, built and checked once an arrangement (the layouts
+    do not depend on the motion, so the scene is built with ep's: one build for all of the arrangement's cells)."""
     from dbpf_jax.loop import _scene, model_key, scenario_of
 
     own = np.asarray(ep.env.params.layouts)
     if model_key(cell) == model_key(ep.cell):
         return own
-    sc = _scene(scenario_of(cell, ep.cfg.n_layouts))
-    if not _same_model(sc.model, ep.sc.model):
-        raise ValueError(f"cells: {model_key(cell)} builds a model other than {model_key(ep.cell)}'s; allowed "
-                         "cells of one model")
-    return np.asarray(sc.layouts, own.dtype)
+    built = ep.__dict__.setdefault("_arrangement_layouts", {})
+    if cell.arrangement not in built:
+        sc = _scene(scenario_of(dataclasses.replace(ep.cell, arrangement=cell.arrangement), ep.cfg.n_layouts))
+        if not _same_model(sc.model, ep.sc.model):
+            raise ValueError(f"cells: {model_key(cell)} builds a model other than {model_key(ep.cell)}'s; allowed "
+                             "cells of one model")
+        built[cell.arrangement] = np.asarray(sc.layouts, own.dtype)
+    return built[cell.arrangement]
 
 
 def _same_model(a, b) -> bool:
