@@ -1,8 +1,9 @@
 """The MJX closed-loop program traces and shards on the CPU without compiling (compiling it takes ~11 min here).
 
 In a child process with two host devices: the chunk program of a batch that mixes DBPF variants, motion
-profiles and arrangements of one model (per-episode arguments) keeps the state's shapes, and lowering it over a two-device mesh splits every
-per-episode input along the episode axis. The controller runs in groups of two (LoopConfig.controller_group, as the
+profiles and arrangements of one model (per-episode arguments; each episode its arrangement's layouts, and the
+same program text whichever arrangement's Episodes runs it, two processes at once) keeps the state's shapes, and
+lowering it over a two-device mesh splits every per-episode input along the episode axis. The controller runs in groups of two (LoopConfig.controller_group, as the
 GPU sweeps run it); what the groups compute is tests/test_sweep_batching.py's (grouped_vmap against vmap).
 """
 
@@ -13,16 +14,16 @@ import sys
 from pathlib import Path
 
 _CHILD = r"""
-import json, sys
+import hashlib, json, sys
 import jax, jax.numpy as jnp, numpy as np
 sys.path.insert(0, {root!r})
 import dataclasses
 from dbpf_jax import loop, loop_mjx
 from dbpf_jax.experiments import Cell
 
-cell = Cell("middle", 1, "cluttered", "constant", 0.08)
-cells = [cell, Cell("middle", 1, "cluttered", "disturbed", 0.08),
-         Cell("middle", 1, "neat", "varying", (0.06, 0.1))]  # the other arrangement: the same model and program
+cells = [Cell("middle", 1, "cluttered", "constant", 0.08), Cell("middle", 1, "cluttered", "disturbed", 0.08),
+         Cell("middle", 1, "neat", "varying", (0.06, 0.1))]  # two arrangements: the same model and program
+cell = Cell("middle", 1, sys.argv[1], "constant", 0.08)  # the Episodes the batch runs on: either arrangement
 methods = ["dbpf", "dbpf-no-rs", "dbpf-no-vm"]
 # the controller two episodes at a time (LoopConfig.controller_group, as the GPU sweeps run it; None runs the same
 # program with one group)
@@ -32,9 +33,10 @@ keys, sharding, B_pad = loop_mjx._keys_and_sharding([0, 1, 2], None)
 init, chunk = loop_mjx._fns(ep, False)
 abl, dyn = loop_mjx.episode_args(ep, methods, cells, B_pad)
 layouts = loop_mjx.episode_layouts(ep, cells, B_pad)
-neat = loop.Episodes(cells[2], "mjx", lc).env.params.layouts
-layouts_ok = (np.array_equal(layouts[0], ep.env.params.layouts) and np.array_equal(layouts[2], neat)
-              and np.array_equal(layouts[3], neat) and not np.array_equal(neat, ep.env.params.layouts))
+own = {{a: np.asarray(loop._scene(loop.scenario_of(Cell("middle", 1, a, "constant", 0.08), lc.n_layouts)).layouts,
+                    np.float32) for a in ("cluttered", "neat")}}
+layouts_ok = (all(np.array_equal(np.asarray(layouts[i]), own[c.arrangement]) for i, c in enumerate(cells + cells[-1:]))
+              and not np.array_equal(own["neat"], own["cluttered"]))
 state = jax.eval_shape(init, keys, dyn, layouts)
 scalar = jax.ShapeDtypeStruct((), jnp.int32)
 sh = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), t)
@@ -44,6 +46,7 @@ lowered = chunk.lower((scalar, scalar, sh(state)), sh(abl), sh(dyn))  # one trac
 same = same_as_state(lowered.out_info[0][2])
 text = lowered.as_text()
 print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same), layouts_ok=bool(layouts_ok),
+                      sha=hashlib.sha256(text.encode()).hexdigest(),
                       split=text.count('sdy.sharding<@mesh, [{{"ep"}}') + text.count("devices=[2"),
                       motion=np.asarray(dyn[0]).tolist(), vm=np.asarray(abl.vm).tolist(),
                       rs=np.asarray(abl.rs).tolist(), speed=np.asarray(dyn[1]).tolist(),
@@ -54,13 +57,20 @@ print(json.dumps(dict(B_pad=B_pad, n_dev=len(jax.devices()), same=bool(same), la
 def test_chunk_traces_with_per_episode_arguments_and_shards_over_two_devices(tmp_path):
     root = str(Path(__file__).resolve().parents[1])
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    p = subprocess.run([sys.executable, "-c", _CHILD.format(root=root)], capture_output=True, text=True, env=env,
-                       timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
-    r = json.loads(p.stdout.strip().splitlines()[-1])
+    procs = [subprocess.Popen([sys.executable, "-c", _CHILD.format(root=root), a], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for a in ("cluttered", "neat")]
+    rs = []
+    for p in procs:
+        out, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err[-3000:]
+        rs.append(json.loads(out.strip().splitlines()[-1]))
+    # the batch on either arrangement's Episodes: a fresh process lowers the same program text (the chunk never
+    # reads the layouts; in one process a second lowering differs in private function names and Warp's call ids)
+    assert rs[0]["sha"] == rs[1]["sha"]
+    r = rs[0]
     assert r["n_dev"] == 2 and r["B_pad"] == 4  # three episodes padded to a multiple of two devices
     assert r["same"]  # the chunk keeps the state's shapes and dtypes
-    assert r["layouts_ok"]  # each episode starts from its own arrangement's layouts (the neat one's are not ep's)
+    assert r["layouts_ok"] and rs[1]["layouts_ok"]  # each episode gets its own arrangement's layouts
     from dbpf_jax import sim
 
     assert r["motion"] == [sim.MOTION_CODE[m] for m in ("constant", "disturbed", "varying", "varying")]

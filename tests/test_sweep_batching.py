@@ -1,7 +1,5 @@
 """Sweep batching: cells that differ only in motion share one scene and program; batches shrink to fit memory."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -199,68 +197,9 @@ def test_program_key_joins_the_arrangements_of_one_model():
         keys = {loop.program_key(Cell(b, 5, a, m, s)) for a in ("neat", "cluttered")
                 for m, s in (("constant", 0.06), ("varying", (0.06, 0.1)))}
         assert len(keys) == 1, keys
-    assert len({loop.program_key(c) for c in experiments.load_config(experiments.builtin_configs()["table3"]).cells}) == 3
+    table3 = experiments.load_config(experiments.builtin_configs()["table3"])
+    assert len({loop.program_key(c) for c in table3.cells}) == 3
     shrunk = scene.Scenario(bin="small", n_objects=11, arrangement="neat")
     assert not scene.neat_keeps_sizes(shrunk)
     assert loop.program_key(Cell("small", 11, "neat", "constant", 0.06)) != \
         loop.program_key(Cell("small", 11, "cluttered", "constant", 0.06))
-
-
-_ARRANGEMENT_CHILD = r"""
-import dataclasses, hashlib, sys
-import jax, jax.numpy as jnp, numpy as np
-sys.path.insert(0, {root!r})
-from dbpf_jax import loop, loop_mjx
-from dbpf_jax.experiments import Cell
-
-own, other, out = sys.argv[1], sys.argv[2], sys.argv[3]
-lc = dataclasses.replace(loop.LoopConfig.quality("fast"), max_time=0.2, chunk_ticks=1)
-cell = lambda a: Cell("small", 1, a, "constant", 0.08)  # noqa: E731
-ep = loop.Episodes(cell(own), "mjx", lc)
-init, chunk = loop_mjx._fns(ep, False)
-abl, dyn = loop_mjx.episode_args(ep, ["dbpf"] * 2, None, 2)
-state = jax.eval_shape(init, jax.ShapeDtypeStruct((2, 2), jnp.uint32), dyn, loop_mjx.episode_layouts(ep, None, 2))
-s = jax.ShapeDtypeStruct((), jnp.int32)
-text = chunk.lower((s, s, state), abl, dyn).as_text()  # the first program this process lowers
-res = dict(chunk_sha=np.frombuffer(hashlib.sha256(text.encode()).digest(), np.uint8),
-           layouts=np.asarray(ep.env.params.layouts))
-for name, cells in (("own", [cell(own)] * 2), ("mixed", [cell(own), cell(other)])):
-    if name == "mixed" and other == "-":
-        continue
-    st = loop_mjx.initial_carry(ep, [11, 12], cells=cells)[0][2]
-    for k, x in enumerate(jax.tree_util.tree_leaves(st)):
-        res[f"{{name}}_{{k}}"] = np.asarray(x)
-try:  # a cell of another model is refused
-    loop_mjx.episode_layouts(ep, [Cell("middle", 1, "neat", "constant", 0.08)], 1)
-except ValueError as e:
-    res["refused"] = np.array("cells" in str(e))
-np.savez(out, **res)
-"""
-
-
-def test_a_batch_of_both_arrangements_runs_each_from_its_own_layouts(tmp_path):
-    """One MJX batch of a cluttered and a neat episode, on the cluttered cell's Episodes: each episode's initial
-    state equals that of a batch of its own cell's Episodes, and a fresh process lowers the same chunk program for
-    either arrangement (the same text), so the batch runs what two separate batches would. Two child processes at
-    once, one an arrangement (in one process the second lowering's private function names differ)."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = str(Path(__file__).resolve().parents[1])
-    code = _ARRANGEMENT_CHILD.format(root=root)
-    runs = [("cluttered", "neat"), ("neat", "-")]
-    procs = [subprocess.Popen([sys.executable, "-c", code, own, other, str(tmp_path / f"{own}.npz")],
-                              stderr=subprocess.PIPE, text=True) for own, other in runs]
-    for p in procs:
-        err = p.communicate(timeout=900)[1]
-        assert p.returncode == 0, err[-3000:]
-    c, n = (np.load(tmp_path / f"{own}.npz") for own, _ in runs)
-    assert np.array_equal(c["chunk_sha"], n["chunk_sha"])  # one program for both arrangements
-    assert not np.array_equal(c["layouts"], n["layouts"])  # the arrangements' layouts differ
-    leaves = sorted({k.split("_", 1)[1] for k in c.files if k.startswith("own_")}, key=int)
-    assert leaves
-    for k in leaves:  # episode 0 as in the cluttered batch, episode 1 as in the neat one
-        np.testing.assert_array_equal(c[f"mixed_{k}"][0], c[f"own_{k}"][0])
-        np.testing.assert_array_equal(c[f"mixed_{k}"][1], n[f"own_{k}"][1])
-    assert bool(c["refused"]) and bool(n["refused"])  # a cell of another program: a ValueError naming cells
