@@ -375,7 +375,8 @@ def run_cpu(ep: Episodes, method: str, seeds, record: bool = False, on_tick=None
     cfg = ep.cfg.agent
     c_init, c_step, abl = ep.controller(method)  # DBPF, an ablation, or a baseline
     keys = episode_keys(seeds)
-    k_env, k_ctrl, k_sens = (jnp.stack(k) for k in zip(*[jax.random.split(k, 3) for k in keys]))
+    # each key split as alone, in one call (not one split and one stack an episode)
+    k_env, k_ctrl, k_sens = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(keys), 1, 0)
     state = ep.env.reset_batch(k_env)
     obs = ep.env.observe_batch(state)
     B = len(seeds)

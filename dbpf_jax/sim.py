@@ -346,8 +346,7 @@ def _links_to_boxes(p: Params, link_xpos, link_xmat, c, R, h) -> jax.Array:
     R (B, 3, 3), h (B, 3)), given the links' capsule geom poses link_xpos (7, 3), link_xmat (7, 3, 3), in the form
     the platform compiles well (`lax.platform_dependent`: only that platform's form reaches XLA): the CPU's is
     _links_to_boxes_fused, one reduction a link, every other's (the GPU's) _links_to_boxes_chunks, a scan over chunks
-    of LINK_CHUNK points. Both give the same floats (a minimum of the
-    same distances).
+    of LINK_CHUNK points. Both give the same floats (a minimum of the same distances).
 
     On the GPU the fused form's seven reductions over 1,643-5,554 points each compiled for minutes: the check alone
     at 512 episodes 50.2 s on an H200 (over 200 s on an H100 with five other compiles beside it), the chunks' 5.1 s;
