@@ -208,6 +208,13 @@ card_peak() {  # FILE: the largest of card_memory's samples in FILE, or null whe
 print(max(u) if u else "null")' "$1"
 }
 
+sweep_limit() {  # SECONDS: SIGTERM every sweep process after SECONDS, so a call ends with what the stored batches
+  # hold (kill $watchdog when they end first; its sleep is killed with it: a sleep left holding the call's stdout
+  # would keep the call open to its end)
+  ( trap 'kill $s; exit' TERM; sleep "$1" & s=$!; wait $s; pkill -TERM -f "dbpf_jax.cli sweep" ) > /dev/null 2>&1 &
+  watchdog=$!
+}
+
 mjx_impl() {  # warp where warp-lang imports (the warp stage installs it), unless MJX_IMPL says otherwise
   if [ -n "${MJX_IMPL:-}" ]; then echo "$MJX_IMPL"
   elif python3 -c "import warp" 2>/dev/null; then echo warp
@@ -396,10 +403,7 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
         wait
       } >> "$OUT/grid/grid.log" 2>&1 &
       runner=$!
-      # (its sleep killed with it: a sleep left holding the call's stdout would keep the call open to its end)
-      ( trap 'kill $s; exit' TERM; sleep "${GRID_LIMIT:-550}" & s=$!; wait $s; pkill -TERM -f "dbpf_jax.cli sweep" ) \
-        > /dev/null 2>&1 &
-      watchdog=$!
+      sweep_limit "${GRID_LIMIT:-550}"
       wait $runner
       t1=$(date +%s.%N)
       kill $watchdog $sampler 2>/dev/null
@@ -422,6 +426,33 @@ print(json.dumps({k: v for k, v in out.items() if k != "tables"}),
       {t: v["trials"] for t, v in out["tables"].items()})
 PY
       grep -E 'Error|Traceback|MJX batch' "$OUT/grid/grid.log" | tail -20 ;;
+    arrangements)  # A/B, on one card at once: Table III's 2,400 trials with a bin's neat and cluttered cells in
+      # one batch and program (the default since 2026-12-24 17:00, loop.program_key; 3 processes) and with each
+      # arrangement apart (--arrangements-apart, the earlier batching; 6 processes), the same seeds; controller
+      # groups of 128, PREALLOCATE=false, AB_LIMIT (default 550 s) stops both. On 2026-12-24 18:40 the H100's grid
+      # (shared) picked 2,383 of 2,400 against 2,358 and 2,366 in two H200 grids (apart; McNemar p 0.0015 and
+      # 0.019): the card or the batching? $OUT/arrangements/ holds both databases, their `dbpf compare`, the log
+      # and arrangements.json (wall time, card peak)
+      mkdir -p "$OUT/arrangements" && : > "$OUT/arrangements/arrangements.log"
+      card_memory /tmp/arrangements_mem.txt
+      t0=$(date +%s.%N)
+      {
+        PREALLOCATE=false SHARDS=3 sweep table3 arrangements/table3_shared --controller-group 128 &
+        PREALLOCATE=false SHARDS=6 sweep table3 arrangements/table3_apart --controller-group 128 \
+          --arrangements-apart &
+        wait
+      } >> "$OUT/arrangements/arrangements.log" 2>&1 &
+      runner=$!
+      sweep_limit "${AB_LIMIT:-550}"
+      wait $runner
+      t1=$(date +%s.%N)
+      kill $watchdog $sampler 2>/dev/null
+      rm -f "$OUT"/arrangements/*.png "$OUT"/arrangements/*.md
+      python3 -m dbpf_jax.cli compare "$OUT/arrangements/table3_apart.sqlite" "$OUT/arrangements/table3_shared.sqlite" \
+        --out "$OUT/arrangements/compare_apart_shared.md" | grep -E 'all|Error'
+      echo "{\"wall_s\": $(python3 -c "print($t1 - $t0)"), \"card_peak_mb\": $(card_peak /tmp/arrangements_mem.txt)}" \
+        | tee "$OUT/arrangements/arrangements.json"
+      grep -E 'Error|Traceback|MJX batch' "$OUT/arrangements/arrangements.log" | tail -12 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)

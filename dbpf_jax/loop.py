@@ -475,10 +475,12 @@ def default_controller_group(backend: str) -> int | None:
 
 
 def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None = None, quality: str = "full",
-                      mjx_impl: str = "jax", controller_group: int | None = None):
+                      mjx_impl: str = "jax", controller_group: int | None = None, share_arrangements: bool = True):
     """A `sweep.BatchRunner` for `cfg`, and the back end, device name and batch size it uses (mjx_impl: MJX's
     "jax" or "warp" implementation; controller_group: `LoopConfig.controller_group`, default None on MJX and
-    CPU_CONTROLLER_GROUP on the C MuJoCo back end)."""
+    CPU_CONTROLLER_GROUP on the C MuJoCo back end; share_arrangements: on MJX, batch both arrangements of one
+    model together (`program_key`), or, False, each arrangement apart (`model_key`, as before 2026-12-24 17:00:
+    the A/B of the two))."""
     platform = jax.default_backend()
     if backend == "auto":
         backend = "mjx" if platform == "gpu" else "cpu"
@@ -493,6 +495,7 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
     if batch < 1:
         raise ValueError(f"batch: allowed an integer >= 1; got {batch}")
     cache: dict = {}
+    mjx_key = program_key if share_arrangements else model_key
 
     def backend_of(method: str) -> str:
         # the baselines' planners are host code (OMPL through pure_callback): they run on the C MuJoCo back end
@@ -503,7 +506,7 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         # cells differing only in motion and speed share the scene (and on MJX the compiled programs, as do the
         # arrangements of one model: program_key); on the CPU use_cell rebuilds CpuEnv's jitted pieces, which read
         # the params when first traced
-        key = (be, model_key(cell) if be == "cpu" else program_key(cell))
+        key = (be, model_key(cell) if be == "cpu" else mjx_key(cell))
         if key not in cache:
             cache.clear()
             t0 = time.perf_counter()
@@ -529,11 +532,11 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
         return out
 
     def group(cell: Cell, method: str):
-        """MJX: one batch for every cell of a program (`program_key`) and every DBPF variant (they share one
-        program)."""
+        """MJX: one batch for every cell of a program (`program_key`; `model_key` where share_arrangements is
+        False) and every DBPF variant (they share one program)."""
         if backend_of(method) == "cpu":
             return cell.key, method
-        return program_key(cell), "dbpf"
+        return mjx_key(cell), "dbpf"
 
     run_batch.group = group
     # what the episodes' outcomes depend on, for the sweep's check that a resumed run adds trials of the same

@@ -30,6 +30,10 @@ def add_arguments(p):
                    help="run the controller step G episodes at a time (its scratch memory, most of a batch's, "
                         "then scales with G, not the batch; LoopConfig.controller_group); default: the whole batch "
                         "on MJX, loop.CPU_CONTROLLER_GROUP (2) on the C MuJoCo back end")
+    p.add_argument("--arrangements-apart", action="store_true",
+                   help="MJX: batch each arrangement of a bin apart (a program each), where by default the neat and "
+                        "cluttered cells of one model share a batch and a program (loop.program_key); the same "
+                        "trials and seeds either way")
     p.add_argument("--max-trials", type=int, default=None,
                    help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
                         "call; the rest follow into the same database)")
@@ -100,7 +104,8 @@ def main(args) -> int:
 
     runner, backend, device, batch = make_batch_runner(cfg, backend=args.backend, batch=args.batch,
                                                        quality=args.quality, mjx_impl=args.mjx_impl,
-                                                       controller_group=args.controller_group)
+                                                       controller_group=args.controller_group,
+                                                       share_arrangements=not args.arrangements_apart)
     if backend == "mjx" and args.mjx_impl == "warp":
         backend = "mjx-warp"
     from dbpf_jax.sweep import SettingsChanged, run_sweep
