@@ -432,14 +432,15 @@ PY
       # groups of 128, PREALLOCATE=false, AB_LIMIT (default 550 s) stops both. On 2026-12-24 18:40 the H100's grid
       # (shared) picked 2,383 of 2,400 against 2,358 and 2,366 in two H200 grids (apart; McNemar p 0.0015 and
       # 0.019): the card or the batching? $OUT/arrangements/ holds both databases, their `dbpf compare`, the log
-      # and arrangements.json (wall time, card peak)
+      # and arrangements.json (wall time, card peak). BINS=small,large: only those bins (a process a bin each way)
       mkdir -p "$OUT/arrangements" && : > "$OUT/arrangements/arrangements.log"
+      bins=${BINS:+--bins $BINS} n3=$(echo "${BINS:-small,middle,large}" | tr ',' '\n' | grep -c .)
       card_memory /tmp/arrangements_mem.txt
       t0=$(date +%s.%N)
       {
-        PREALLOCATE=false SHARDS=3 sweep table3 arrangements/table3_shared --controller-group 128 &
-        PREALLOCATE=false SHARDS=6 sweep table3 arrangements/table3_apart --controller-group 128 \
-          --arrangements-apart &
+        PREALLOCATE=false SHARDS=$n3 sweep table3 arrangements/table3_shared --controller-group 128 $bins &
+        PREALLOCATE=false SHARDS=$((2 * n3)) sweep table3 arrangements/table3_apart --controller-group 128 \
+          --arrangements-apart $bins &
         wait
       } >> "$OUT/arrangements/arrangements.log" 2>&1 &
       runner=$!
