@@ -545,5 +545,6 @@ def make_batch_runner(cfg: SweepConfig, backend: str = "auto", batch: int | None
     run_batch.settings = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(lc), default=repr)).items()
                           if k not in ("mjx_impl", "controller_group")}
     run_batch.controller_group = lc.controller_group  # recorded in the run's note
+    run_batch.arrangements_apart = backend == "mjx" and not share_arrangements  # so is this
     run_batch.settings_absent = {f"agent.{k}": v for k, v in agent.ADDED_NEUTRAL.items()}
     return run_batch, backend, device, batch

@@ -118,6 +118,8 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
         ran = 0
         cg = getattr(run_batch, "controller_group", None)  # how the episodes ran, beside the batch (not a setting)
         note = f"pid {os.getpid()}" + ("" if cg is None else f", controller_group {cg}")
+        if getattr(run_batch, "arrangements_apart", False):  # how they were batched (loop.make_batch_runner)
+            note += ", arrangements apart"
         run_id = store.start_run(cfg.name, backend, device, batch, note=note, settings=settings, code=code_version())
         try:
             for items in groups.values():

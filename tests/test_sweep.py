@@ -51,11 +51,12 @@ def test_max_trials_runs_a_prefix_and_the_rest_follows(tmp_path):
     assert len(first.calls) == 1  # one whole batch, the first cell's
     grouped = Recorder()
     grouped.controller_group = 2  # how the runner runs its controller: in the run's note, beside the batch
+    grouped.arrangements_apart = True  # and how it batched the cells (make_batch_runner's share_arrangements)
     out = run_sweep(cfg, db, grouped, batch=4, backend="test", device="cpu", progress=False)
     assert (out["ran"], out["skipped"]) == (4, 4)
     with ResultStore(db) as s:
         notes = [r["note"] for r in s.runs()]
-    assert "controller_group" not in notes[0] and notes[1].endswith(", controller_group 2")
+    assert "controller_group" not in notes[0] and notes[1].endswith(", controller_group 2, arrangements apart")
 
 
 def test_sweep_cli_names_a_bad_filter():

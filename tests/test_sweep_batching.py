@@ -202,7 +202,7 @@ def test_program_key_joins_the_arrangements_of_one_model():
     # the sweep's MJX groups: the three programs, or, with the arrangements apart, a scene each (six)
     for share, n in ((True, 3), (False, 6)):
         run = loop.make_batch_runner(table3, backend="mjx", share_arrangements=share)[0]
-        assert len({run.group(c, "dbpf") for c in table3.cells}) == n
+        assert len({run.group(c, "dbpf") for c in table3.cells}) == n and run.arrangements_apart == (not share)
     shrunk = scene.Scenario(bin="small", n_objects=11, arrangement="neat")
     assert not scene.neat_keeps_sizes(shrunk)
     assert loop.program_key(Cell("small", 11, "neat", "constant", 0.06)) != \
