@@ -24,6 +24,9 @@
 #   loopvar   benchmarks/closed_loop.py --full under each of LOOP_VARIANTS (benchmarks/_variants.py), 1,024 episodes
 #   groups    benchmarks/closed_loop.py --full at each BATCH:GROUP of GROUP_RUNS (the controller in groups of GROUP)
 #   grid      Tables I-III's 3,800 DBPF trials at once from empty databases (GRID_SHARDS processes a table), timed
+#   arrangements  Table III with a bin's arrangements in one batch (the default) and apart, at once: the A/B
+#   batching  benchmarks/arrangement_batching.py: an episode's state in a mixed batch against its own cell's, bit
+#             for bit, and a batch against itself run again (BATCHING_ARGS)
 #   compile   benchmarks/compile_probe.py: the contact check's compile time at 512 and 8,192 episodes by how its points enter
 #   freeze    benchmarks/done_ticks.py --backend mjx: a done episode stays frozen; the controller group-ticks skipped
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
@@ -454,6 +457,8 @@ PY
       echo "{\"wall_s\": $(python3 -c "print($t1 - $t0)"), \"card_peak_mb\": $(card_peak /tmp/arrangements_mem.txt)}" \
         | tee "$OUT/arrangements/arrangements.json"
       grep -E 'Error|Traceback|MJX batch' "$OUT/arrangements/arrangements.log" | tail -12 ;;
+    batching)
+      python3 benchmarks/arrangement_batching.py --out "$OUT" --repeat ${BATCHING_ARGS:-} 2>&1 | grep -E '^\{|Error|Traceback' ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
