@@ -211,11 +211,19 @@ card_peak() {  # FILE: the largest of card_memory's samples in FILE, or null whe
 print(max(u) if u else "null")' "$1"
 }
 
-sweep_limit() {  # SECONDS: SIGTERM every sweep process after SECONDS, so a call ends with what the stored batches
-  # hold (kill $watchdog when they end first; its sleep is killed with it: a sleep left holding the call's stdout
-  # would keep the call open to its end)
-  ( trap 'kill $s; exit' TERM; sleep "$1" & s=$!; wait $s; pkill -TERM -f "dbpf_jax.cli sweep" ) > /dev/null 2>&1 &
+limited() {  # LOG SECONDS FN: run FN (sweeps started in the background, then `wait`), its output to LOG, and SIGTERM
+  # every sweep process after SECONDS, so a call ends with what the stored batches hold; t0 and t1 its start and end;
+  # then stops the watchdog (its sleep killed with it: a sleep left holding the call's stdout would keep the call
+  # open to its end) and card_memory's sampler
+  local log=$1 limit=$2 fn=$3 runner watchdog
+  t0=$(date +%s.%N)
+  "$fn" >> "$log" 2>&1 &
+  runner=$!
+  ( trap 'kill $s; exit' TERM; sleep "$limit" & s=$!; wait $s; pkill -TERM -f "dbpf_jax.cli sweep" ) > /dev/null 2>&1 &
   watchdog=$!
+  wait $runner
+  t1=$(date +%s.%N)
+  kill $watchdog $sampler 2>/dev/null
 }
 
 mjx_impl() {  # warp where warp-lang imports (the warp stage installs it), unless MJX_IMPL says otherwise
@@ -397,19 +405,14 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
       read -r s1 s2 s3 <<< "$shards"
       group=${GRID_GROUP:-128} mem=${GRID_MEM_FRACTION:-}
       [ "$group" = none ] && group="" || group="--controller-group $group"
-      card_memory /tmp/grid_mem.txt
-      t0=$(date +%s.%N)
-      {
+      grid_sweeps() {
         PREALLOCATE=false MEM_FRACTION=$mem SHARDS=$s1 sweep table1 grid/table1 $group ${SWEEP_ARGS:-} &
         PREALLOCATE=false MEM_FRACTION=$mem SHARDS=$s2 sweep "${TABLE2_CONFIG:-table2}" grid/table2 --methods dbpf $group ${SWEEP_ARGS:-} &
         PREALLOCATE=false MEM_FRACTION=$mem SHARDS=$s3 sweep table3 grid/table3 $group ${SWEEP_ARGS:-} &
         wait
-      } >> "$OUT/grid/grid.log" 2>&1 &
-      runner=$!
-      sweep_limit "${GRID_LIMIT:-550}"
-      wait $runner
-      t1=$(date +%s.%N)
-      kill $watchdog $sampler 2>/dev/null
+      }
+      card_memory /tmp/grid_mem.txt
+      limited "$OUT/grid/grid.log" "${GRID_LIMIT:-550}" grid_sweeps
       rm -f "$OUT"/grid/*.png "$OUT"/grid/*.md  # `dbpf report` remakes them from the databases (8 files a call)
       python3 - "$OUT/grid" "$t0" "$t1" /tmp/grid_mem.txt "$shards" "$group ${SWEEP_ARGS:-}" <<'PY'
 import json, sys
@@ -438,19 +441,14 @@ PY
       # and arrangements.json (wall time, card peak). BINS=small,large: only those bins (a process a bin each way)
       mkdir -p "$OUT/arrangements" && : > "$OUT/arrangements/arrangements.log"
       bins=${BINS:+--bins $BINS} n3=$(echo "${BINS:-small,middle,large}" | tr ',' '\n' | grep -c .)
-      card_memory /tmp/arrangements_mem.txt
-      t0=$(date +%s.%N)
-      {
+      ab_sweeps() {
         PREALLOCATE=false SHARDS=$n3 sweep table3 arrangements/table3_shared --controller-group 128 $bins &
         PREALLOCATE=false SHARDS=$((2 * n3)) sweep table3 arrangements/table3_apart --controller-group 128 \
           --arrangements-apart $bins &
         wait
-      } >> "$OUT/arrangements/arrangements.log" 2>&1 &
-      runner=$!
-      sweep_limit "${AB_LIMIT:-550}"
-      wait $runner
-      t1=$(date +%s.%N)
-      kill $watchdog $sampler 2>/dev/null
+      }
+      card_memory /tmp/arrangements_mem.txt
+      limited "$OUT/arrangements/arrangements.log" "${AB_LIMIT:-550}" ab_sweeps
       rm -f "$OUT"/arrangements/*.png "$OUT"/arrangements/*.md
       python3 -m dbpf_jax.cli compare "$OUT/arrangements/table3_apart.sqlite" "$OUT/arrangements/table3_shared.sqlite" \
         --out "$OUT/arrangements/compare_apart_shared.md" | grep -E 'all|Error'
