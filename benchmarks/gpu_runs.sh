@@ -112,6 +112,10 @@
 # at GROUP_RUNS="8192:512" GROUP_CHUNKS=2 390 s (220 s of it the initial carry's host work, mended after);
 # `GRID_SHARDS="1 3 6" grid` 379 s (the 3,800 trials, peak 62,470 MB, compile 102-108 s a process): the grid and the
 # 8,192 run fit one fresh machine's budget with room to spare.
+# On 2026-12-24 18:29 a fresh H100 (a new checkout: no .warpcache): the install 3.3 s, the part's copy 0.2 s;
+# `GROUP_RUNS="8192:512" GROUP_CHUNKS=2 warp groups cache` 289 s (114 s of it Warp's kernel compile, in the
+# initial carry); then `GRID_SHARDS="1 3 3" grid` 297 s (the 3,800 trials in 295 s, peak 44.2 GB, compile 68-70 s a
+# process, 25 more Warp kernels). The machine was taken back during the next call (215 s charged).
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
