@@ -29,8 +29,8 @@ from dbpf_jax import loop, loop_mjx  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
-def run(ep: loop.Episodes, seeds, cells, ticks: int) -> list[np.ndarray]:
-    """The batch's state after `ticks` ticks (whole chunks), as host arrays leaf by leaf."""
+def run(ep: loop.Episodes, seeds, cells, ticks: int) -> dict[str, np.ndarray]:
+    """The batch's state after `ticks` ticks (whole chunks): host arrays by leaf path."""
     carry, B_pad, (abl, dyn) = loop_mjx.initial_carry(ep, seeds, cells=cells)
     chunk = loop_mjx.compiled_chunk(ep, B_pad)
     while int(carry[0]) < ticks:
@@ -38,10 +38,11 @@ def run(ep: loop.Episodes, seeds, cells, ticks: int) -> list[np.ndarray]:
     return {jax.tree_util.keystr(k): np.asarray(x) for k, x in jax.tree_util.tree_leaves_with_path(carry[2])}
 
 
-def lane_diff(a: dict, i: int, b: dict, j: int, batch: int = 2) -> dict:
-    """How episode i of state a differs from episode j of state b: the per-episode leaves (leading axis the batch)
-    not bit-equal, and the largest absolute difference over the float ones; leaves of another leading size
-    (MJX Warp's buffers shared by the batch's worlds, empty ones) are counted apart, not compared."""
+def lane_diff(a: dict, i: int, b: dict, j: int, batch: int) -> dict:
+    """How episode i of state a differs from episode j of state b (both of `batch` episodes): the per-episode
+    leaves (leading axis the batch) not bit-equal, and the largest absolute difference over the float ones; leaves
+    of another leading size (MJX Warp's buffers shared by the batch's worlds, empty ones) are counted apart, not
+    compared."""
     differ, worst, shared = [], 0.0, 0
     for name, x in a.items():
         y = b[name]
@@ -74,6 +75,7 @@ def main(argv=None) -> int:
     if loop.program_key(clut) != loop.program_key(neat):
         raise SystemExit(f"--bin {args.bin}: its arrangements do not share a program")
     seeds = [11, 12]
+    B = len(seeds)
     t0 = time.perf_counter()
     ep_c = loop.Episodes(clut, "mjx", lc)
     ep_n = loop.Episodes(neat, "mjx", lc)
@@ -85,11 +87,11 @@ def main(argv=None) -> int:
     out = dict(benchmark="arrangement_batching", device=f"{jax.default_backend()}:{jax.devices()[0].device_kind}",
                impl=args.impl, quality=args.quality, bin=args.bin, seeds=seeds, ticks=int(args.ticks),
                build_s=build_s,
-               cluttered_mixed_vs_own=lane_diff(mixed, 0, own_c, 0),
-               neat_mixed_vs_own=lane_diff(mixed, 1, own_n, 1),
-               arrangements_differ=lane_diff(own_c, 1, own_n, 1))  # the same seed, two layouts: not equal
+               cluttered_mixed_vs_own=lane_diff(mixed, 0, own_c, 0, B),
+               neat_mixed_vs_own=lane_diff(mixed, 1, own_n, 1, B),
+               arrangements_differ=lane_diff(own_c, 1, own_n, 1, B))  # the same seed, two layouts: not equal
     if args.repeat:
-        out["cluttered_repeat"] = lane_diff(own_c, 0, run(ep_c, seeds, [clut, clut], args.ticks), 0)
+        out["cluttered_repeat"] = lane_diff(own_c, 0, run(ep_c, seeds, [clut, clut], args.ticks), 0, B)
     out["run_s"] = time.perf_counter() - t0
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "arrangement_batching.json"), "w") as f:
