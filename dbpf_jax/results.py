@@ -393,12 +393,9 @@ def paired(before: list[dict], after: list[dict]) -> list[dict]:
     return out
 
 
-def paired_markdown(before: list[dict], after: list[dict]) -> str:
-    """`paired` as a Markdown table, a cell named by what varies across the sweep (bin, objects, arrangement,
-    motion, speed) and its method."""
-    rows = paired(before, after)
-    if not rows:
-        return "(no trial is in both runs)\n"
+def _cell_namer(rows: list[dict]):
+    """A function naming a summary row of `paired` or `repeats` by what varies across the rows' cells (bin,
+    objects, arrangement, motion, speed) and, where there are several, its method; the row over all "**all**"."""
     cells = [json.loads(r["cell"]) for r in rows if r["cell"] != "all"]
     varying = [k for k in ("bin", "objects", "arrangement", "motion", "speed")
                if len({json.dumps(c.get(k)) for c in cells}) > 1]
@@ -418,6 +415,16 @@ def paired_markdown(before: list[dict], after: list[dict]) -> str:
             parts.append(METHOD_NAMES.get(r["method"], r["method"]))
         return ", ".join(parts) or METHOD_NAMES.get(r["method"], r["method"])
 
+    return name
+
+
+def paired_markdown(before: list[dict], after: list[dict]) -> str:
+    """`paired` as a Markdown table, a cell named by what varies across the sweep (bin, objects, arrangement,
+    motion, speed) and its method."""
+    rows = paired(before, after)
+    if not rows:
+        return "(no trial is in both runs)\n"
+    name = _cell_namer(rows)
     out = ["| cell | n | picked before | picked after | only before | only after | McNemar p | "
            "discordant (if independent) | collided before | collided after |", "|" + " --- |" * 10]
     for r in rows:
@@ -427,6 +434,74 @@ def paired_markdown(before: list[dict], after: list[dict]) -> str:
     note = ("\nDiscordant: trials picked in one run only. In brackets: their expected number if a trial's two "
             "outcomes were independent at the two success rates; near it, the seed does not carry the outcome "
             "and pairing gains no power over two unpaired samples.\n")
+    return "\n".join(out) + "\n" + note
+
+
+def cochran_q(x) -> tuple[float, float]:
+    """Cochran's Q test that k related binary samples share one success rate: x (n trials, k runs) of 0/1, the
+    same trial in a row. Q = (k - 1) (k sum_j C_j^2 - N^2) / (k N - sum_i R_i^2) (C_j: run j's successes, R_i:
+    trial i's, N: all), chi-square with k - 1 degrees of freedom under the null. Returns (Q, p); where no trial's
+    outcome differs between runs Q is 0 and p 1. For k = 2 it is McNemar's uncorrected chi-square."""
+    import numpy as np
+    from scipy.stats import chi2
+
+    x = np.asarray(x, dtype=np.int64)
+    if x.ndim != 2 or x.shape[1] < 2:
+        raise ValueError(f"x: a (trials, runs) array with at least 2 runs, not shape {x.shape}")
+    k = x.shape[1]
+    c, r = x.sum(axis=0), x.sum(axis=1)
+    n_all = int(r.sum())
+    den = k * n_all - int((r * r).sum())
+    if den == 0:
+        return 0.0, 1.0
+    q = (k - 1) * (k * int((c * c).sum()) - n_all * n_all) / den
+    return float(q), float(chi2.sf(q, k - 1))
+
+
+def repeats(runs: list[list[dict]]) -> list[dict]:
+    """Several runs of one sweep config, trial by trial (the same seeds): for each cell and method and over all
+    trials (cell and method "all"), n (trials in every run), each run's successes, Cochran's Q and its p (do the
+    runs share one success rate?) and `by_picked`, how many trials were picked in 0, 1, ..., k of the k runs.
+    Trials missing from any run are left out; a trial whose seed differs between runs: ValueError."""
+    if len(runs) < 2:
+        raise ValueError(f"runs: at least 2 runs to compare, got {len(runs)}")
+    import numpy as np
+
+    keyed = [{(r["sweep"], r["cell"], r["method"], r["trial"]): r for r in rows} for rows in runs]
+    common = sorted(set.intersection(*(set(d) for d in keyed)))
+    groups = defaultdict(list)
+    for key in common:
+        seeds = {d[key]["seed"] for d in keyed}
+        if len(seeds) > 1:
+            raise ValueError(f"trial {key}: seeds {sorted(seeds)} in the runs; they are not of the same sweep config")
+        groups[key[1], key[2]].append([bool(d[key]["success"]) for d in keyed])
+    out = []
+    for (cell, method), xs in sorted(groups.items()) + [(("all", "all"), [x for v in groups.values() for x in v])]:
+        if not xs:
+            continue
+        x = np.array(xs, dtype=np.int64)
+        q, p = cochran_q(x)
+        out.append(dict(cell=cell, method=method, n=len(x), picked=x.sum(axis=0).tolist(), q=q, p=p,
+                        by_picked=np.bincount(x.sum(axis=1), minlength=x.shape[1] + 1).tolist()))
+    return out
+
+
+def repeats_markdown(runs: list[list[dict]], names: list[str] | None = None) -> str:
+    """`repeats` as a Markdown table: a row a cell, a column a run (its trials picked), Cochran's Q and p."""
+    rows = repeats(runs)
+    if not rows:
+        return "(no trial is in every run)\n"
+    names = names or [f"run {j + 1}" for j in range(len(runs))]
+    name = _cell_namer(rows)
+    out = ["| cell | n | " + " | ".join(f"picked, {m}" for m in names) + " | Cochran's Q | p |",
+           "|" + " --- |" * (len(names) + 4)]
+    for r in rows:
+        out.append(f"| {name(r)} | {r['n']} | " + " | ".join(map(str, r["picked"])) + f" | {r['q']:.2f} | {r['p']:.2g} |")
+    k = len(runs)
+    spread = ", ".join(f"{m} in {j}" for j, m in enumerate(rows[-1]["by_picked"]))
+    note = (f"\nCochran's Q: whether the {k} runs share one success rate (chi-square, {k - 1} degrees of freedom); "
+            f"a small p says the runs differ by more than trial-level chance. Trials by the number of runs that "
+            f"picked them (of {k}): {spread}.\n")
     return "\n".join(out) + "\n" + note
 
 

@@ -172,3 +172,65 @@ def test_cli_runs_as_a_module():
     assert out.returncode == 2
     assert "dbpf sweep: error: config 'no_such_config' not found" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_cochran_q_against_closed_forms():
+    """Two runs: Q is McNemar's uncorrected chi-square (b - c)^2 / (b + c), p = erfc(sqrt(Q / 2)) (1 degree of
+    freedom). Three runs of hand-made outcomes: Q by the other textbook form, k (k - 1) sum_j (C_j - mean C)^2 /
+    sum_i R_i (k - R_i), and p = exp(-Q / 2) (2 degrees of freedom). Runs that agree on every trial: (0, 1)."""
+    import numpy as np
+
+    from dbpf_jax.results import cochran_q
+
+    b, c = 9, 3  # picked only in run 1, only in run 2; plus 20 picked by both, 4 by neither
+    x2 = np.array([[1, 0]] * b + [[0, 1]] * c + [[1, 1]] * 20 + [[0, 0]] * 4)
+    q, p = cochran_q(x2)
+    assert math.isclose(q, (b - c) ** 2 / (b + c)) and math.isclose(p, math.erfc(math.sqrt(q / 2)))
+    x3 = np.array([[1, 1, 0], [1, 0, 0], [1, 1, 1], [0, 0, 0], [1, 0, 1], [1, 1, 0], [1, 0, 0], [0, 1, 0]])
+    k, cj, ri = 3, x3.sum(0), x3.sum(1)  # C = (6, 4, 2), sum R (k - R) = 12
+    q_ref = k * (k - 1) * float(((cj - cj.mean()) ** 2).sum()) / float((ri * (k - ri)).sum())
+    q, p = cochran_q(x3)
+    assert math.isclose(q, q_ref) and math.isclose(q, 48 / 12) and math.isclose(p, math.exp(-q / 2))
+    assert cochran_q(np.ones((5, 4))) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="x: .*at least 2 runs"):
+        cochran_q(np.ones((5, 1)))
+
+
+def test_repeats_of_a_sweep_count_by_trial_and_the_cli_tables_them(tmp_path, capsys):
+    """Three runs of one sweep: each cell's successes a run, Cochran's Q per cell and over all, the trials by how
+    many runs picked them; a trial missing from one run is left out; other seeds are refused. `dbpf compare` with
+    three databases prints the repeats table, with two the paired one."""
+    from dbpf_jax.cli import main as dbpf
+    from dbpf_jax.results import cochran_q, repeats
+
+    cfg = load_config("table3")
+    a, b = cfg.cells[0], cfg.cells[1]
+    pick = {0: [1, 1, 0, 1], 1: [1, 0, 0, 1], 2: [1, 1, 1, 0]}  # run -> cell a's trials 0..3 picked
+    runs = [[_row(a, "dbpf", t, pick[j][t], 5.0, False) for t in range(4)] + [_row(b, "dbpf", 0, j != 1, 5.0, False)]
+            for j in range(3)]
+    runs[2].append(_row(b, "dbpf", 1, True, 5.0, False))  # in run 3 only: left out
+    rows = {r["cell"]: r for r in repeats(runs)}
+    assert rows[a.key]["n"] == 4 and rows[a.key]["picked"] == [3, 2, 3] and rows[a.key]["by_picked"] == [0, 1, 2, 1]
+    assert rows[b.key]["picked"] == [1, 0, 1] and rows["all"]["n"] == 5 and rows["all"]["picked"] == [4, 2, 4]
+    import numpy as np
+
+    x_all = np.array([[pick[j][t] for j in range(3)] for t in range(4)] + [[1, 0, 1]])
+    assert (rows["all"]["q"], rows["all"]["p"]) == pytest.approx(cochran_q(x_all))
+    with pytest.raises(ValueError, match="seeds"):
+        repeats([runs[0], runs[1], [dict(r, seed=r["seed"] + 1) for r in runs[2]]])
+    with pytest.raises(ValueError, match="runs: at least 2"):
+        repeats(runs[:1])
+    paths = []
+    for j, rs in enumerate(runs):
+        paths.append(str(tmp_path / f"run{j}.sqlite"))
+        with ResultStore(paths[-1]) as s:
+            s.add(rs)
+    assert dbpf(["compare", *paths]) == 0
+    out = capsys.readouterr().out
+    assert "| picked, run0 | picked, run1 | picked, run2 | Cochran's Q | p |" in out
+    assert f"| **all** | 5 | 4 | 2 | 4 | {rows['all']['q']:.2f} | {rows['all']['p']:.2g} |" in out
+    assert "0 in 0, 1 in 1, 3 in 2, 1 in 3" in out
+    assert dbpf(["compare", *paths[:2]]) == 0 and "McNemar p" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:  # bad input: one line naming the argument, exit 2
+        dbpf(["compare", *paths[:2], str(tmp_path / "none.sqlite")])
+    assert e.value.code == 2 and "dbpf compare: error: more[0]: no such file" in capsys.readouterr().err
