@@ -116,6 +116,11 @@
 # `GROUP_RUNS="8192:512" GROUP_CHUNKS=2 warp groups cache` 289 s (114 s of it Warp's kernel compile, in the
 # initial carry); then `GRID_SHARDS="1 3 3" grid` 297 s (the 3,800 trials in 295 s, peak 44.2 GB, compile 68-70 s a
 # process, 25 more Warp kernels). The machine was taken back during the next call (215 s charged).
+# On 2026-12-24 20:31 a fresh H100 (a new checkout: no .warpcache): the install 4.8 s (95 s held with the start), the
+# part's copy 0.3 s; `XLA_PYTHON_CLIENT_ALLOCATOR=platform GROUP_RUNS="8192:512" GROUP_CHUNKS=1 GROUP_CHUNK_TICKS=10
+# warp groups batching cache` 447 s (the initial carry 159 s with Warp's kernel compile, the batching check 142 s);
+# `arrangements` 355 s (nine processes, compile 72-74 s each), then again with AB_LIMIT=400 285 s (compile 6 s: the
+# programs from JAX's cache): five calls in 1,211 s of device time.
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
@@ -441,7 +446,8 @@ PY
       # arrangement apart (--arrangements-apart, the earlier batching; 6 processes), the same seeds; controller
       # groups of 128, PREALLOCATE=false, AB_LIMIT (default 550 s) stops both. On 2026-12-24 18:40 the H100's grid
       # (shared) picked 2,383 of 2,400 against 2,358 and 2,366 in two H200 grids (apart; McNemar p 0.0015 and
-      # 0.019): the card or the batching? $OUT/arrangements/ holds both databases, their `dbpf compare`, the log
+      # 0.019): the card or the batching? (Neither: run twice on one H100 on 2026-12-24 20:31, apart and shared
+      # agreed, p 1 and 0.8; benchmarks/README.md.) $OUT/arrangements/ holds both databases, their `dbpf compare`, the log
       # and arrangements.json (wall time, card peak). BINS=small,large: only those bins (a process a bin each way)
       mkdir -p "$OUT/arrangements" && : > "$OUT/arrangements/arrangements.log"
       bins=${BINS:+--bins $BINS} n3=$(echo "${BINS:-small,middle,large}" | tr ',' '\n' | grep -c .)
