@@ -10,8 +10,11 @@ The cluttered episode of `mixed` is checked against lane 0 of the cluttered batc
 the neat batch. MJX's Warp implementation keeps one contact buffer for all the worlds of a batch, so this is where
 a batch-mate could reach an episode. On a GPU a batch need not repeat itself (the contact kernels' atomics), so
 `--repeat` also runs the cluttered batch a second time: the bar the other comparisons are held to.
+`--deterministic` runs it all in sim.make_deterministic's mode: on a GPU the repeat should then be bit-equal, and
+the mixed batch is checked bit for bit as on a CPU.
 
     python benchmarks/arrangement_batching.py --out DIR [--impl warp|jax] [--ticks 100] [--quality fast|full]
+        [--repeat] [--deterministic [run_to_run|gpu_to_gpu]]
 """
 
 import argparse
@@ -66,7 +69,14 @@ def main(argv=None) -> int:
     p.add_argument("--ticks", type=int, default=100, help="ticks to run (rounded up to whole chunks of 25)")
     p.add_argument("--bin", default="small", choices=("small", "middle", "large"))
     p.add_argument("--repeat", action="store_true", help="also run the cluttered batch again (the GPU's bar)")
+    p.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
+                   default=None, help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
+                                      "with --repeat on a GPU, whether the batch then repeats bit for bit")
     args = p.parse_args(argv)
+    if args.deterministic:  # before JAX's first computation
+        from dbpf_jax.sim import make_deterministic
+
+        make_deterministic(args.deterministic)
     if args.ticks < 1:
         raise SystemExit(f"--ticks: allowed an integer >= 1; got {args.ticks}")
     lc = dataclasses.replace(loop.LoopConfig.quality(args.quality), mjx_impl=args.impl, chunk_ticks=25)
@@ -86,6 +96,7 @@ def main(argv=None) -> int:
     own_n = run(ep_n, seeds, [neat, neat], args.ticks)
     out = dict(benchmark="arrangement_batching", device=f"{jax.default_backend()}:{jax.devices()[0].device_kind}",
                impl=args.impl, quality=args.quality, bin=args.bin, seeds=seeds, ticks=int(args.ticks),
+               deterministic=args.deterministic,
                build_s=build_s,
                cluttered_mixed_vs_own=lane_diff(mixed, 0, own_c, 0, B),
                neat_mixed_vs_own=lane_diff(mixed, 1, own_n, 1, B),

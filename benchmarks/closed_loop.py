@@ -96,8 +96,15 @@ def main(argv=None):
                     help="the controller's form: base (as committed) or candidates of _variants.py joined by '+'")
     ap.add_argument("--controller-group", type=int, default=None, metavar="G",
                     help="the controller step G episodes at a time (LoopConfig.controller_group; default: the batch)")
+    ap.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
+                    default=None, help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
+                                       "what a bit-reproducible run costs")
     ap.add_argument("--out", type=Path, help="directory for closed_loop.json")
     a = ap.parse_args(argv)
+    if a.deterministic:  # before JAX's first computation
+        from dbpf_jax.sim import make_deterministic
+
+        make_deterministic(a.deterministic)
     if a.controller_group is not None and a.controller_group < 1:
         raise SystemExit(f"--controller-group: allowed an integer >= 1; got {a.controller_group}")
     try:
@@ -121,7 +128,7 @@ def main(argv=None):
     res = dict(benchmark="closed_loop", device=f"{dev.platform}:{dev.device_kind}", n_devices=len(jax.devices()),
                host=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
                load_avg=os.getloadavg(), full=a.full, mjx_impl=a.mjx_impl, variant=a.variant,
-               controller_group=a.controller_group,
+               controller_group=a.controller_group, deterministic=a.deterministic,
                cell=dataclasses.asdict(cell),
                camera=[c.intr.width, c.intr.height], mppi_samples=c.controller.mppi.num_samples,
                mppi_horizon=c.controller.mppi.horizon, build_s=t_build, rows=rows)

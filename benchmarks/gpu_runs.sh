@@ -27,6 +27,9 @@
 #   arrangements  Table III with a bin's arrangements in one batch (the default) and apart, at once: the A/B
 #   batching  benchmarks/arrangement_batching.py: an episode's state in a mixed batch against its own cell's, bit
 #             for bit, and a batch against itself run again (BATCHING_ARGS)
+#   determinism  sim.make_deterministic on the GPU: the batching check in that mode (a batch run again bit-equal?)
+#             and the closed loop's rate with and without it. DETERMINISTIC=run_to_run|gpu_to_gpu also runs every
+#             sweep (dbpf sweep --deterministic), the groups and the batching stage in the mode
 #   compile   benchmarks/compile_probe.py: the contact check's compile time at 512 and 8,192 episodes by how its points enter
 #   freeze    benchmarks/done_ticks.py --backend mjx: a done episode stays frozen; the controller group-ticks skipped
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
@@ -252,7 +255,7 @@ sweep() {  # name db-stem [extra sweep args]; SHARDS=N runs N sweep processes on
       ${MEM_FRACTION:+XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION} \
       /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
         --no-progress --mjx-impl "$(mjx_impl)" ${MAX_TRIALS:+--max-trials $MAX_TRIALS} \
-        $([ "$n" -gt 1 ] && echo "--shard $i/$n") "$@" \
+        $([ "$n" -gt 1 ] && echo "--shard $i/$n") ${DETERMINISTIC:+--deterministic $DETERMINISTIC} "$@" \
         2> >(grep --line-buffered -v -i -E "warp|^\s+(Average|Page size|Swaps|File system|Socket|Signals|Minor|Major|Voluntary|Involuntary|Percent|System time|User time|Command|Exit status)" \
              | sed -u "s|^|$tag|" >&2); } | sed -u "s|^|$tag|" &
   done
@@ -386,6 +389,7 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
         XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" \
           --batches "$b" ${GROUP_CHUNKS:+--chunks $GROUP_CHUNKS} \
           ${GROUP_CHUNK_TICKS:+--chunk-ticks $GROUP_CHUNK_TICKS} ${GROUP_VARIANT:+--variant $GROUP_VARIANT} \
+          ${DETERMINISTIC:+--deterministic $DETERMINISTIC} \
           $([ "$g" != none ] && echo "--controller-group $g") --out "/tmp/loop_groups/${b}_$g" >> "$OUT/groups.log" 2>&1
         kill $sampler 2>/dev/null
         echo "{\"batch\": $b, \"controller_group\": \"$g\", \"card_peak_mb\": $(card_peak "/tmp/groups_mem_${b}_$g.txt")}" \
@@ -466,7 +470,25 @@ PY
         | tee "$OUT/arrangements/arrangements.json"
       grep -E 'Error|Traceback|MJX batch' "$OUT/arrangements/arrangements.log" | tail -12 ;;
     batching)
-      python3 benchmarks/arrangement_batching.py --out "$OUT" --repeat ${BATCHING_ARGS:-} 2>&1 | grep -E '^\{|Error|Traceback' ;;
+      python3 benchmarks/arrangement_batching.py --out "$OUT" --repeat ${DETERMINISTIC:+--deterministic $DETERMINISTIC} \
+        ${BATCHING_ARGS:-} 2>&1 | grep -E '^\{|Error|Traceback' ;;
+    determinism)  # sim.make_deterministic on the GPU (DETERMINISTIC, default run_to_run): (1) the batching check in
+      # that mode, $OUT/determinism/arrangement_batching.json: does the cluttered batch now repeat bit for bit, and
+      # is a mixed batch's episode then bit-equal to its own cell's (as on the CPU)? (2) what the mode costs:
+      # closed_loop.py --full at DET_BATCH (default 1024) episodes, DET_TICKS ticks (default 50, one timed chunk),
+      # without and with it, one process each, in $OUT/determinism/closed_loop_{off,on}.json. Warp compiles its
+      # kernels again for the mode (~2-3 min in the first process; a .warpcache made without it does not hold them)
+      mkdir -p "$OUT/determinism" && : > "$OUT/determinism/determinism.log"
+      mode=${DETERMINISTIC:-run_to_run}
+      python3 benchmarks/arrangement_batching.py --out "$OUT/determinism" --repeat --deterministic "$mode" \
+        ${BATCHING_ARGS:-} >> "$OUT/determinism/determinism.log" 2>&1
+      for det in off on; do
+        python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches "${DET_BATCH:-1024}" --chunks 1 \
+          --chunk-ticks "${DET_TICKS:-50}" $([ $det = on ] && echo "--deterministic $mode") \
+          --out "/tmp/determinism_$det" >> "$OUT/determinism/determinism.log" 2>&1 \
+          && cp "/tmp/determinism_$det/closed_loop.json" "$OUT/determinism/closed_loop_$det.json"
+      done
+      grep -E '^\{|Error|Traceback' "$OUT/determinism/determinism.log" | tail -12 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)

@@ -177,6 +177,61 @@ def is_warp(p: Params) -> bool:
     return p.host_model is not None
 
 
+DETERMINISTIC_MODES = ("run_to_run", "gpu_to_gpu")
+XLA_DETERMINISTIC_FLAG = "--xla_gpu_exclude_nondeterministic_ops=true"
+
+
+def make_deterministic(mode: str = "run_to_run") -> int:
+    """Make this process's MJX Warp physics and XLA GPU programs repeat bit for bit, run to run.
+
+    On a GPU neither does so by default: MJX Warp's kernels hand out contact slots and sum into shared arrays with
+    atomics whose order CUDA does not fix, and XLA may lower a scatter-add to atomics, so one batch run twice
+    parts after a few ticks and a trial's outcome owes little to its seed (benchmarks/README.md, "Table III's
+    arrangements A/B on one H100, twice"). Warp's deterministic mode (`warp.config.deterministic`, warp-lang >=
+    1.15) lowers those atomics to a record, sort and reduce in a fixed order: "run_to_run" repeats on one GPU
+    architecture, "gpu_to_gpu" aims to across them. XLA's `XLA_DETERMINISTIC_FLAG` keeps nondeterministic ops
+    out of its GPU programs. Both are process-wide.
+
+    Call it before JAX's first computation (XLA reads its flags once, when its first backend starts) and before
+    MJX Warp's first step: the Warp modules already created (those of `import mujoco.mjx`) get the option here,
+    those created later from `warp.config`. Their kernels compile again for it (not from a kernel cache made
+    without it). A CPU runs both deterministically already; there the mode leaves the results unchanged.
+
+    Args:
+        mode: "run_to_run" or "gpu_to_gpu".
+
+    Returns:
+        How many existing Warp modules were given the mode.
+
+    Raises:
+        ValueError: `mode` is not one of DETERMINISTIC_MODES.
+        RuntimeError: JAX's backends have started without XLA's flag in XLA_FLAGS (too late to add it).
+    """
+    import os
+
+    if mode not in DETERMINISTIC_MODES:
+        raise ValueError(f"mode: allowed one of {DETERMINISTIC_MODES}; got {mode!r}")
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if XLA_DETERMINISTIC_FLAG not in flags.split():
+        if xla_bridge.backends_are_initialized():
+            raise RuntimeError(f"make_deterministic: JAX's backends already started without {XLA_DETERMINISTIC_FLAG} "
+                               "in XLA_FLAGS; call it before JAX's first computation, or set the flag in XLA_FLAGS")
+        os.environ["XLA_FLAGS"] = f"{flags} {XLA_DETERMINISTIC_FLAG}".strip()
+    import warp as wp
+    from warp._src.context import user_modules  # warp-lang 1.18 (pinned): every Warp module by name
+
+    det = wp.DeterministicMode[mode.upper()]
+    wp.config.deterministic = det
+    n = 0
+    for module in list(user_modules.values()):
+        if module.options.get("deterministic") != det:
+            wp.set_module_options({"deterministic": det}, module=module)
+            n += 1
+    return n
+
+
 MESH_SPACING = 0.008  # m, sample spacing on the links' collision meshes for the contact check (robot_env_distances)
 
 

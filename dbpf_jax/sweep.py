@@ -120,6 +120,8 @@ def run_sweep(cfg: SweepConfig, db: str, run_batch: BatchRunner, batch: int, bac
         note = f"pid {os.getpid()}" + ("" if cg is None else f", controller_group {cg}")
         if getattr(run_batch, "arrangements_apart", False):  # how they were batched (loop.make_batch_runner)
             note += ", arrangements apart"
+        if getattr(run_batch, "deterministic", None):  # sim.make_deterministic's mode (dbpf sweep --deterministic)
+            note += f", deterministic {run_batch.deterministic}"
         run_id = store.start_run(cfg.name, backend, device, batch, note=note, settings=settings, code=code_version())
         try:
             for items in groups.values():

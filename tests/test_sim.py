@@ -336,3 +336,62 @@ def test_scripted_pick_same_outcome_on_mjx_warp(cpu_pick):
     assert float(m.t_lift[0]) == pytest.approx(float(mc.t_lift[0]), abs=0.1)
     assert list(np.asarray(m.unstable)) == [False, True] and not bool(m.success[1])
     np.testing.assert_allclose(np.asarray(q[1, -1]), np.asarray(q[1, 1]))  # frozen after the blow-up
+
+
+DETERMINISTIC_CHECK = """
+import os, sys
+import mujoco.mjx  # MJX's Warp modules exist before the call, as in a sweep process
+import warp as wp
+from warp._src.context import user_modules
+from dbpf_jax import sim
+
+n = sim.make_deterministic("run_to_run")
+assert n > 20, n  # mujoco_warp's modules, made at import
+assert wp.config.deterministic == wp.DeterministicMode.RUN_TO_RUN
+assert all(m.options["deterministic"] == wp.DeterministicMode.RUN_TO_RUN for m in user_modules.values())
+assert sim.XLA_DETERMINISTIC_FLAG in os.environ["XLA_FLAGS"].split()
+assert sim.make_deterministic("run_to_run") == 0  # nothing left to change; the flag not added twice
+assert os.environ["XLA_FLAGS"].split().count(sim.XLA_DETERMINISTIC_FLAG) == 1
+
+@wp.kernel(module="unique")
+def later(x: wp.array(dtype=float)):  # a module made after the call (mujoco_warp makes some on first use)
+    x[0] = 1.0
+assert later.module.options["deterministic"] == wp.DeterministicMode.RUN_TO_RUN
+try:
+    sim.make_deterministic("always")
+except ValueError as e:
+    assert "mode: allowed one of ('run_to_run', 'gpu_to_gpu')" in str(e), e
+else:
+    raise AssertionError("a bad mode was taken")
+import jax.numpy as jnp
+assert float(jnp.ones(3).sum()) == 3.0  # XLA starts with the flag (an unknown flag would abort it)
+print("ok")
+"""
+
+LATE_CHECK = """
+import jax.numpy as jnp
+from dbpf_jax import sim
+jnp.ones(1).block_until_ready()  # JAX's backend has started: XLA has read its flags
+try:
+    sim.make_deterministic()
+except RuntimeError as e:
+    assert "call it before JAX's first computation" in str(e), e
+    print("ok")
+"""
+
+
+def test_make_deterministic_sets_warp_modules_and_xla_flag(tmp_path):
+    """sim.make_deterministic gives every Warp module, those made before the call and after, Warp's
+    deterministic mode, adds XLA's flag (which this XLA accepts), refuses a bad mode by name, and refuses once
+    JAX's backend runs without the flag (too late for XLA to read it). In child processes: both are
+    process-wide. (That the mode leaves a CPU run bit-equal was checked once, benchmarks/README.md.)"""
+    pytest.importorskip("warp", reason="warp-lang is not installed (pip install -e '.[test]' installs it)")
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    for name, code in (("det.py", DETERMINISTIC_CHECK), ("late.py", LATE_CHECK)):
+        (tmp_path / name).write_text(code)  # a file: Warp reads a kernel's source from it
+        out = subprocess.run([sys.executable, str(tmp_path / name)], capture_output=True, text=True, timeout=300,
+                             env=env)
+        assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]

@@ -52,11 +52,13 @@ def test_max_trials_runs_a_prefix_and_the_rest_follows(tmp_path):
     grouped = Recorder()
     grouped.controller_group = 2  # how the runner runs its controller: in the run's note, beside the batch
     grouped.arrangements_apart = True  # and how it batched the cells (make_batch_runner's share_arrangements)
+    grouped.deterministic = "run_to_run"  # and sim.make_deterministic's mode (dbpf sweep --deterministic)
     out = run_sweep(cfg, db, grouped, batch=4, backend="test", device="cpu", progress=False)
     assert (out["ran"], out["skipped"]) == (4, 4)
     with ResultStore(db) as s:
         notes = [r["note"] for r in s.runs()]
-    assert "controller_group" not in notes[0] and notes[1].endswith(", controller_group 2, arrangements apart")
+    assert "controller_group" not in notes[0] and notes[1].endswith(
+        ", controller_group 2, arrangements apart, deterministic run_to_run")
 
 
 def test_sweep_cli_names_a_bad_filter():
@@ -345,3 +347,26 @@ def test_code_version_names_the_commit_and_a_dirty_tree(tmp_path, monkeypatch):
     (tmp_path / "dbpf_jax" / "a.py").write_text("x = 2\n")
     monkeypatch.setenv("DBPF_CODE_VERSION", "abc1234")
     assert code_version(tmp_path) == f"src {source_digest(tmp_path)}, git {head}+dirty, given abc1234"
+
+
+def test_sweep_cli_deterministic_mode_reaches_the_run_note(tmp_path):
+    """`dbpf sweep --deterministic` sets sim.make_deterministic's mode before JAX starts (else it would raise) and
+    the run's note records it; a shard with no scene group runs no trial. In a child process: the mode is
+    process-wide."""
+    pytest.importorskip("warp", reason="warp-lang is not installed (pip install -e '.[test]' installs it)")
+    import os
+    import subprocess
+    import sys
+
+    db = tmp_path / "d.sqlite"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-m", "dbpf_jax.cli", "sweep", "table3", "--db", str(db), "--backend", "mjx",
+                          "--mjx-impl", "warp", "--deterministic", "--shard", "7/8", "--no-progress"],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    with ResultStore(str(db)) as s:
+        assert [r["note"].split(", ", 1)[1] for r in s.runs()] == ["deterministic run_to_run"]
+        assert s.rows() == []
+    bad = subprocess.run([sys.executable, "-m", "dbpf_jax.cli", "sweep", "table3", "--db", str(db), "--deterministic",
+                          "always"], capture_output=True, text=True, timeout=300, env=env)
+    assert bad.returncode == 2 and "--deterministic: invalid choice: 'always'" in bad.stderr

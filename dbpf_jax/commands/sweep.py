@@ -34,6 +34,11 @@ def add_arguments(p):
                    help="MJX: batch each arrangement of a bin apart (a program each), where by default the neat and "
                         "cluttered cells of one model share a batch and a program (loop.program_key); the same "
                         "trials and seeds either way")
+    p.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
+                   default=None,
+                   help="MJX on a GPU: run MJX Warp's atomics and XLA's programs in a fixed order, so a trial repeats "
+                        "bit for bit run to run (sim.make_deterministic; slower, and Warp compiles its kernels again); "
+                        "recorded in the run's note. A CPU is deterministic already")
     p.add_argument("--max-trials", type=int, default=None,
                    help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
                         "call; the rest follow into the same database)")
@@ -66,6 +71,10 @@ def _only(cfg, field: str, arg, conv, flag: str | None = None):
 def main(args) -> int:
     import dataclasses
 
+    if args.deterministic:  # before JAX's first computation (XLA reads its flags once)
+        from dbpf_jax.sim import make_deterministic
+
+        make_deterministic(args.deterministic)
     from dbpf_jax.loop import log_to_stderr
 
     log_to_stderr()  # the MJX batches' wall times
@@ -108,6 +117,7 @@ def main(args) -> int:
                                                        share_arrangements=not args.arrangements_apart)
     if backend == "mjx" and args.mjx_impl == "warp":
         backend = "mjx-warp"
+    runner.deterministic = args.deterministic  # how the episodes ran, for the run's note (not a setting)
     from dbpf_jax.sweep import SettingsChanged, run_sweep
 
     try:
