@@ -70,8 +70,9 @@ def main(argv=None) -> int:
     p.add_argument("--bin", default="small", choices=("small", "middle", "large"))
     p.add_argument("--repeat", action="store_true", help="also run the cluttered batch again (the GPU's bar)")
     p.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
-                   default=None, help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
-                                      "with --repeat on a GPU, whether the batch then repeats bit for bit")
+                   default=None,
+                   help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
+                        "with --repeat on a GPU, whether the batch then repeats bit for bit")
     args = p.parse_args(argv)
     if args.deterministic:  # before JAX's first computation
         from dbpf_jax.sim import make_deterministic

@@ -97,8 +97,9 @@ def main(argv=None):
     ap.add_argument("--controller-group", type=int, default=None, metavar="G",
                     help="the controller step G episodes at a time (LoopConfig.controller_group; default: the batch)")
     ap.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
-                    default=None, help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
-                                       "what a bit-reproducible run costs")
+                    default=None,
+                    help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
+                         "what a bit-reproducible run costs")
     ap.add_argument("--out", type=Path, help="directory for closed_loop.json")
     a = ap.parse_args(argv)
     if a.deterministic:  # before JAX's first computation
