@@ -496,7 +496,8 @@ def repeats_markdown(runs: list[list[dict]], names: list[str] | None = None) -> 
     out = ["| cell | n | " + " | ".join(f"picked, {m}" for m in names) + " | Cochran's Q | p |",
            "|" + " --- |" * (len(names) + 4)]
     for r in rows:
-        out.append(f"| {name(r)} | {r['n']} | " + " | ".join(map(str, r["picked"])) + f" | {r['q']:.2f} | {r['p']:.2g} |")
+        picked = " | ".join(map(str, r["picked"]))
+        out.append(f"| {name(r)} | {r['n']} | {picked} | {r['q']:.2f} | {r['p']:.2g} |")
     k = len(runs)
     spread = ", ".join(f"{m} in {j}" for j, m in enumerate(rows[-1]["by_picked"]))
     note = (f"\nCochran's Q: whether the {k} runs share one success rate (chi-square, {k - 1} degrees of freedom); "
