@@ -27,9 +27,10 @@
 #   arrangements  Table III with a bin's arrangements in one batch (the default) and apart, at once: the A/B
 #   batching  benchmarks/arrangement_batching.py: an episode's state in a mixed batch against its own cell's, bit
 #             for bit, and a batch against itself run again (BATCHING_ARGS)
-#   determinism  sim.make_deterministic on the GPU: the batching check in that mode (a batch run again bit-equal?)
-#             and the closed loop's rate with and without it. DETERMINISTIC=run_to_run|gpu_to_gpu also runs every
-#             sweep (dbpf sweep --deterministic), the groups and the batching stage in the mode
+#   determinism  sim.make_deterministic on the GPU (DET_PARTS): physics across processes with and without it
+#             (bit-equal?), the batching check in the mode, the closed loop's rate with and without it.
+#             DETERMINISTIC=run_to_run|gpu_to_gpu also runs every sweep (dbpf sweep --deterministic), the groups and
+#             the batching stage in the mode
 #   compile   benchmarks/compile_probe.py: the contact check's compile time at 512 and 8,192 episodes by how its points enter
 #   freeze    benchmarks/done_ticks.py --backend mjx: a done episode stays frozen; the controller group-ticks skipped
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
@@ -472,23 +473,37 @@ PY
     batching)
       python3 benchmarks/arrangement_batching.py --out "$OUT" --repeat ${DETERMINISTIC:+--deterministic $DETERMINISTIC} \
         ${BATCHING_ARGS:-} 2>&1 | grep -E '^\{|Error|Traceback' ;;
-    determinism)  # sim.make_deterministic on the GPU (DETERMINISTIC, default run_to_run): (1) the batching check in
-      # that mode, $OUT/determinism/arrangement_batching.json: does the cluttered batch now repeat bit for bit, and
-      # is a mixed batch's episode then bit-equal to its own cell's (as on the CPU)? (2) what the mode costs:
-      # closed_loop.py --full at DET_BATCH (default 1024) episodes, DET_TICKS ticks (default 50, one timed chunk),
-      # without and with it, one process each, in $OUT/determinism/closed_loop_{off,on}.json. Warp compiles its
-      # kernels again for the mode (~2-3 min in the first process; a .warpcache made without it does not hold them)
-      mkdir -p "$OUT/determinism" && : > "$OUT/determinism/determinism.log"
+    determinism)  # sim.make_deterministic on the GPU (mode DETERMINISTIC, default run_to_run), in $OUT/determinism/,
+      # DET_PARTS (default "physics batching loop"; each about 3-4 min on a fresh machine, so two calls there):
+      # physics: benchmarks/determinism.py, MJX Warp's physics in four processes (off, off, the mode, the mode) at
+      #   DET_PHYS_BATCH episodes (default 1024), 100 ticks: bit-equal across processes with the mode, not without?
+      #   and its env-steps/s with and without (determinism.json)
+      # batching: arrangement_batching.py --repeat in the mode: does a batch now repeat bit for bit within a process,
+      #   and is a mixed batch's episode then bit-equal to its own cell's, as on the CPU? (arrangement_batching.json)
+      # loop: closed_loop.py --full at DET_BATCH episodes (default 1024), DET_TICKS ticks (default 50, one timed
+      #   chunk), without and with the mode, a process each (closed_loop_{off,on}.json): what the mode costs.
+      # Warp compiles its kernels again for the mode (a .warpcache made without it does not hold them)
+      mkdir -p "$OUT/determinism" && touch "$OUT/determinism/determinism.log"
       mode=${DETERMINISTIC:-run_to_run}
-      python3 benchmarks/arrangement_batching.py --out "$OUT/determinism" --repeat --deterministic "$mode" \
-        ${BATCHING_ARGS:-} >> "$OUT/determinism/determinism.log" 2>&1
-      for det in off on; do
-        python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches "${DET_BATCH:-1024}" --chunks 1 \
-          --chunk-ticks "${DET_TICKS:-50}" $([ $det = on ] && echo "--deterministic $mode") \
-          --out "/tmp/determinism_$det" >> "$OUT/determinism/determinism.log" 2>&1 \
-          && cp "/tmp/determinism_$det/closed_loop.json" "$OUT/determinism/closed_loop_$det.json"
+      for part in ${DET_PARTS:-physics batching loop}; do
+        case $part in
+          physics)
+            python3 benchmarks/determinism.py --out "$OUT/determinism" --modes "off,off,$mode,$mode" \
+              --batch "${DET_PHYS_BATCH:-1024}" --ticks 100 >> "$OUT/determinism/determinism.log" 2>&1 ;;
+          batching)
+            python3 benchmarks/arrangement_batching.py --out "$OUT/determinism" --repeat --deterministic "$mode" \
+              ${BATCHING_ARGS:-} >> "$OUT/determinism/determinism.log" 2>&1 ;;
+          loop)
+            for det in off on; do
+              python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches "${DET_BATCH:-1024}" \
+                --chunks 1 --chunk-ticks "${DET_TICKS:-50}" $([ $det = on ] && echo "--deterministic $mode") \
+                --out "/tmp/determinism_$det" >> "$OUT/determinism/determinism.log" 2>&1 \
+                && cp "/tmp/determinism_$det/closed_loop.json" "$OUT/determinism/closed_loop_$det.json"
+            done ;;
+          *) echo "DET_PARTS: allowed physics, batching, loop; got $part" >&2 ;;
+        esac
       done
-      grep -E '^\{|Error|Traceback' "$OUT/determinism/determinism.log" | tail -12 ;;
+      grep -E '^\{|Error|Traceback' "$OUT/determinism/determinism.log" | tail -16 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
