@@ -201,7 +201,8 @@ def make_deterministic(mode: str = "run_to_run") -> int:
         mode: "run_to_run" or "gpu_to_gpu".
 
     Returns:
-        How many existing Warp modules were given the mode.
+        How many existing Warp modules were given the mode (0 where warp-lang is not installed: then only XLA's
+        flag is set, all that MJX's JAX implementation needs).
 
     Raises:
         ValueError: `mode` is not one of DETERMINISTIC_MODES.
@@ -219,7 +220,10 @@ def make_deterministic(mode: str = "run_to_run") -> int:
             raise RuntimeError(f"make_deterministic: JAX's backends already started without {XLA_DETERMINISTIC_FLAG} "
                                "in XLA_FLAGS; call it before JAX's first computation, or set the flag in XLA_FLAGS")
         os.environ["XLA_FLAGS"] = f"{flags} {XLA_DETERMINISTIC_FLAG}".strip()
-    import warp as wp
+    try:
+        import warp as wp
+    except ImportError:  # no MJX Warp in this environment: XLA's flag is all there is to set
+        return 0
     from warp._src.context import user_modules  # warp-lang 1.18 (pinned): every Warp module by name
 
     det = wp.DeterministicMode[mode.upper()]
