@@ -503,7 +503,8 @@ PY
           *) echo "DET_PARTS: allowed physics, batching, loop; got $part" >&2 ;;
         esac
       done
-      grep -E '^\{|Error|Traceback' "$OUT/determinism/determinism.log" | tail -16 ;;
+      # (an XLA without the flag aborts at its first computation: "Unknown flag in XLA_FLAGS")
+      grep -E '^\{|Error|Traceback|Unknown flag' "$OUT/determinism/determinism.log" | tail -16 ;;
     precision)  # the default float32 matmul precision (TF32 on this GPU?) against "highest", on the same inputs
       python3 benchmarks/matmul_precision.py --out "$OUT" 2>&1 | tail -40 ;;
     cost)  # XLA's cost analysis of the controller step as the GPU compiles it (compiled, not run)
