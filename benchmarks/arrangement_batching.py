@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from dbpf_jax import loop, loop_mjx  # noqa: E402
+from dbpf_jax import loop, loop_mjx, sim  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
@@ -69,15 +69,13 @@ def main(argv=None) -> int:
     p.add_argument("--ticks", type=int, default=100, help="ticks to run (rounded up to whole chunks of 25)")
     p.add_argument("--bin", default="small", choices=("small", "middle", "large"))
     p.add_argument("--repeat", action="store_true", help="also run the cluttered batch again (the GPU's bar)")
-    p.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
+    p.add_argument("--deterministic", choices=sim.DETERMINISTIC_MODES, nargs="?", const="run_to_run",
                    default=None,
                    help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
                         "with --repeat on a GPU, whether the batch then repeats bit for bit")
     args = p.parse_args(argv)
     if args.deterministic:  # before JAX's first computation
-        from dbpf_jax.sim import make_deterministic
-
-        make_deterministic(args.deterministic)
+        sim.make_deterministic(args.deterministic)
     if args.ticks < 1:
         raise SystemExit(f"--ticks: allowed an integer >= 1; got {args.ticks}")
     lc = dataclasses.replace(loop.LoopConfig.quality(args.quality), mjx_impl=args.impl, chunk_ticks=25)

@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 
 import _variants  # noqa: E402
 
-from dbpf_jax import loop, loop_mjx  # noqa: E402
+from dbpf_jax import loop, loop_mjx, sim  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
@@ -96,16 +96,14 @@ def main(argv=None):
                     help="the controller's form: base (as committed) or candidates of _variants.py joined by '+'")
     ap.add_argument("--controller-group", type=int, default=None, metavar="G",
                     help="the controller step G episodes at a time (LoopConfig.controller_group; default: the batch)")
-    ap.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
+    ap.add_argument("--deterministic", choices=sim.DETERMINISTIC_MODES, nargs="?", const="run_to_run",
                     default=None,
                     help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
                          "what a bit-reproducible run costs")
     ap.add_argument("--out", type=Path, help="directory for closed_loop.json")
     a = ap.parse_args(argv)
     if a.deterministic:  # before JAX's first computation
-        from dbpf_jax.sim import make_deterministic
-
-        make_deterministic(a.deterministic)
+        sim.make_deterministic(a.deterministic)
     if a.controller_group is not None and a.controller_group < 1:
         raise SystemExit(f"--controller-group: allowed an integer >= 1; got {a.controller_group}")
     try:
