@@ -5,9 +5,16 @@ each of --modes runs in a child process of its own (the mode is process-wide), f
 control ticks, and saves its final state; then every pair of runs is compared leaf by leaf (the leaves not
 bit-equal, the largest difference of the objects' positions) and each run's env-steps/s is reported (compile
 apart, blocked on the output), so the mode's cost in physics is here too. On a GPU two runs without the mode part
-(the atomics' order); with it they should be bit-equal. On a CPU all are (checked 2026-12-24: 25 ticks, 5 objects).
+(the atomics' order); with it they should be bit-equal. On a CPU all are (checked 2026-12-24: 25 ticks, 5 objects),
+but Warp applies the mode on CUDA devices only, so that shows the plumbing alone.
+
+In the mode MJX Warp runs without CUDA-graph capture (sim.mjx_model: Warp checks its deterministic buffers for
+overflow only outside a capture); --graph-capture keeps the capture, as the H100 run of 2026-12-24 had it (15x
+slower physics, half the episodes blown up, no repeat). --max-records N raises Warp's per-thread record bound
+(deterministic_max_records) where an overflow is reported.
 
     python benchmarks/determinism.py --out DIR [--modes off,off,run_to_run,run_to_run] [--batch 256] [--ticks 100]
+        [--max-records N] [--graph-capture]
 """
 
 from __future__ import annotations
@@ -26,13 +33,14 @@ import numpy as np
 MODES = ("off", "run_to_run", "gpu_to_gpu")
 
 
-def child(mode: str, batch: int, ticks: int, objects: int, out: str) -> None:
+def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records: int = 0,
+          graph_capture: bool = False) -> None:
     """One run in this process: the mode first (before JAX starts), then the physics; its state to `out` (.npz)
     and its timing to `out`.json."""
     if mode != "off":
         from dbpf_jax.sim import make_deterministic
 
-        make_deterministic(mode)
+        make_deterministic(mode, max_records=max_records, graph_capture=graph_capture)
     import dataclasses
 
     import jax
@@ -63,7 +71,8 @@ def child(mode: str, batch: int, ticks: int, objects: int, out: str) -> None:
     np.savez(out, **{f"leaf{i}": v for i, v in enumerate(leaves.values())}, names=np.array(list(leaves)))
     dev = jax.devices()[0]
     Path(out + ".json").write_text(json.dumps(dict(
-        mode=mode, device=f"{dev.platform}:{dev.device_kind}", compile_s=compile_s, first_run_s=run_s,
+        mode=mode, graph_mode=p.mx.opt._impl.graph_mode.name,
+        max_records=max_records, device=f"{dev.platform}:{dev.device_kind}", compile_s=compile_s, first_run_s=run_s,
         run_s=timed_s, env_steps_per_s=batch * ticks * p.substeps / timed_s,
         unstable=int(np.asarray(st.tick.metrics.unstable).sum()))))
 
@@ -90,13 +99,18 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=256, help="episodes (worlds)")
     ap.add_argument("--ticks", type=int, default=100, help="control ticks (50 Hz) of physics")
     ap.add_argument("--objects", type=int, default=11, help="objects in the middle bin")
+    ap.add_argument("--max-records", type=int, default=0,
+                    help="in the mode: Warp's deterministic_max_records (default 0: Warp's static bound)")
+    ap.add_argument("--graph-capture", action="store_true",
+                    help="in the mode: keep MJX Warp's CUDA-graph capture (overflows then go unchecked)")
     ap.add_argument("--child", nargs=2, metavar=("MODE", "FILE"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    for name, v, lo in (("--batch", a.batch, 1), ("--ticks", a.ticks, 1), ("--objects", a.objects, 1)):
+    for name, v, lo in (("--batch", a.batch, 1), ("--ticks", a.ticks, 1), ("--objects", a.objects, 1),
+                         ("--max-records", a.max_records, 0)):
         if v < lo:
             raise SystemExit(f"{name}: allowed an integer >= {lo}; got {v}")
     if a.child:
-        child(a.child[0], a.batch, a.ticks, a.objects, a.child[1])
+        child(a.child[0], a.batch, a.ticks, a.objects, a.child[1], a.max_records, a.graph_capture)
         return 0
     modes = [m.strip() for m in a.modes.split(",") if m.strip()]
     if len(modes) < 2 or not set(modes) <= set(MODES):
@@ -108,7 +122,8 @@ def main(argv=None) -> int:
         f = str(out / f"state_{i}_{mode}.npz")
         t0 = time.perf_counter()
         r = subprocess.run([sys.executable, __file__, "--out", a.out, "--batch", str(a.batch), "--ticks",
-                            str(a.ticks), "--objects", str(a.objects), "--child", mode, f], capture_output=True,
+                            str(a.ticks), "--objects", str(a.objects), "--max-records", str(a.max_records),
+                            *(["--graph-capture"] if a.graph_capture else []), "--child", mode, f], capture_output=True,
                            text=True)
         if r.returncode != 0:
             raise SystemExit(f"run {i} ({mode}) failed:\n{r.stderr[-3000:]}")

@@ -168,9 +168,25 @@ def mjx_host_model(sc: scene.Scene):
 
 def mjx_model(sc: scene.Scene, impl: str = "jax"):
     """The scene's model on MJX (`impl` "jax" or "warp"), with MJX's solver iterations (mjx_host_model)."""
+    return put_mjx_model(mjx_host_model(sc), impl)
+
+
+def put_mjx_model(m, impl: str = "jax"):
+    """mjx.put_model of an MjModel (mjx_host_model's), on MJX's `impl`.
+
+    On Warp in make_deterministic's mode, without CUDA-graph capture unless the mode was asked to keep it
+    (`DETERMINISTIC["graph_capture"]`): Warp checks its deterministic record buffers for overflow only outside a
+    capture, so under MJX Warp's default capture (GraphMode.WARP on a GPU) an overflow would drop records
+    silently; without it the overflow raises, naming the kernel.
+    """
     from mujoco import mjx
 
-    return mjx.put_model(mjx_host_model(sc), impl=impl)
+    kw = {}
+    if impl == "warp" and DETERMINISTIC["mode"] and not DETERMINISTIC["graph_capture"]:
+        from mujoco.mjx.warp.types import GraphMode
+
+        kw["graph_mode"] = GraphMode.NONE
+    return mjx.put_model(m, impl=impl, **kw)
 
 
 def is_warp(p: Params) -> bool:
@@ -179,9 +195,11 @@ def is_warp(p: Params) -> bool:
 
 DETERMINISTIC_MODES = ("run_to_run", "gpu_to_gpu")
 XLA_DETERMINISTIC_FLAG = "--xla_gpu_exclude_nondeterministic_ops=true"
+# make_deterministic's settings in this process (mode None: not called); mjx_model reads them
+DETERMINISTIC: dict = {"mode": None, "max_records": 0, "graph_capture": False}
 
 
-def make_deterministic(mode: str = "run_to_run") -> int:
+def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_capture: bool = False) -> int:
     """Make this process's MJX Warp physics and XLA GPU programs repeat bit for bit, run to run.
 
     On a GPU neither does so by default: MJX Warp's kernels hand out contact slots and sum into shared arrays with
@@ -192,26 +210,40 @@ def make_deterministic(mode: str = "run_to_run") -> int:
     architecture, "gpu_to_gpu" aims to across them. XLA's `XLA_DETERMINISTIC_FLAG` keeps nondeterministic ops
     out of its GPU programs. Both are process-wide.
 
+    Experimental: on an H100 (2026-12-24, warp-lang 1.18, MJX Warp under its default CUDA-graph capture) the mode
+    ran MJX Warp's physics 15x slower and half of 1,024 episodes blew up (none without it), and two runs in the
+    mode did not repeat (benchmarks/README.md, "Warp's deterministic mode on an H100"). Warp sizes each atomic
+    site's record buffer from a static bound (`max_records` per thread raises it; MuJoCo Warp's contact loops are
+    data-dependent) and checks it for overflow only outside a graph capture, so an overflow there drops records
+    without a word. Hence mjx_model builds Warp models without graph capture in this mode (`graph_capture`
+    True keeps it, to reproduce that run), where an overflow raises a RuntimeError naming the kernel.
+
     Call it before JAX's first computation (XLA reads its flags once, when its first backend starts) and before
-    MJX Warp's first step: the Warp modules already created (those of `import mujoco.mjx`) get the option here,
-    those created later from `warp.config`. Their kernels compile again for it (not from a kernel cache made
-    without it). A CPU runs both deterministically already; there the mode leaves the results unchanged.
+    MJX Warp's first step and mjx_model: the Warp modules already created (those of `import mujoco.mjx`) get the
+    options here, those created later from `warp.config`. Their kernels compile again for it (not from a kernel
+    cache made without it: 386 s on a fresh H100). Warp applies the mode on CUDA devices only, so on a CPU it
+    changes nothing (a CPU check shows the plumbing, not the mode).
 
     Args:
         mode: "run_to_run" or "gpu_to_gpu".
+        max_records: Warp's `deterministic_max_records`, records a thread may write per atomic site (0: Warp's
+            static bound).
+        graph_capture: keep MJX Warp's CUDA-graph capture (overflows then go unchecked).
 
     Returns:
-        How many existing Warp modules were given the mode (0 where warp-lang is not installed: then only XLA's
+        How many existing Warp modules were given the options (0 where warp-lang is not installed: then only XLA's
         flag is set, all that MJX's JAX implementation needs).
 
     Raises:
-        ValueError: `mode` is not one of DETERMINISTIC_MODES.
+        ValueError: `mode` is not one of DETERMINISTIC_MODES, or `max_records` is negative.
         RuntimeError: JAX's backends have started without XLA's flag in XLA_FLAGS (too late to add it).
     """
     import os
 
     if mode not in DETERMINISTIC_MODES:
         raise ValueError(f"mode: allowed one of {DETERMINISTIC_MODES}; got {mode!r}")
+    if isinstance(max_records, bool) or not isinstance(max_records, int) or max_records < 0:
+        raise ValueError(f"max_records: allowed an integer >= 0; got {max_records!r}")
     from jax._src import xla_bridge
 
     flags = os.environ.get("XLA_FLAGS", "")
@@ -220,18 +252,19 @@ def make_deterministic(mode: str = "run_to_run") -> int:
             raise RuntimeError(f"make_deterministic: JAX's backends already started without {XLA_DETERMINISTIC_FLAG} "
                                "in XLA_FLAGS; call it before JAX's first computation, or set the flag in XLA_FLAGS")
         os.environ["XLA_FLAGS"] = f"{flags} {XLA_DETERMINISTIC_FLAG}".strip()
+    DETERMINISTIC.update(mode=mode, max_records=max_records, graph_capture=bool(graph_capture))
     try:
         import warp as wp
     except ImportError:  # no MJX Warp in this environment: XLA's flag is all there is to set
         return 0
     from warp._src.context import user_modules  # warp-lang 1.18 (pinned): every Warp module by name
 
-    det = wp.DeterministicMode[mode.upper()]
-    wp.config.deterministic = det
+    opts = {"deterministic": wp.DeterministicMode[mode.upper()], "deterministic_max_records": max_records}
+    wp.config.deterministic, wp.config.deterministic_max_records = opts["deterministic"], max_records
     n = 0
     for module in list(user_modules.values()):
-        if module.options.get("deterministic") != det:
-            wp.set_module_options({"deterministic": det}, module=module)
+        if any(module.options.get(k) != v for k, v in opts.items()):
+            wp.set_module_options(opts, module=module)
             n += 1
     return n
 
@@ -716,13 +749,11 @@ class MjxEnv:
     backend = "mjx"
 
     def __init__(self, sc: scene.Scene, cfg: EnvConfig = EnvConfig(), impl: str = "jax"):
-        from mujoco import mjx
-
         if impl not in ("jax", "warp"):
             raise ValueError(f"impl: allowed 'jax', 'warp'; got {impl!r}")
         self.scene = sc
         m = mjx_host_model(sc)
-        self.params = make_params(sc, cfg, mjx.put_model(m, impl=impl))
+        self.params = make_params(sc, cfg, put_mjx_model(m, impl))
         if impl == "warp":
             self.params = self.params.replace(host_model=m)
 

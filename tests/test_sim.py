@@ -345,6 +345,9 @@ import warp as wp
 from warp._src.context import user_modules
 from dbpf_jax import sim
 
+from mujoco.mjx.warp.types import GraphMode
+from dbpf_jax import scene
+sc = scene.build_scene(scene.Scenario(n_objects=2))  # host side only: JAX has not started
 n = sim.make_deterministic("run_to_run")
 assert n > 20, n  # mujoco_warp's modules, made at import
 assert wp.config.deterministic == wp.DeterministicMode.RUN_TO_RUN
@@ -352,6 +355,20 @@ assert all(m.options["deterministic"] == wp.DeterministicMode.RUN_TO_RUN for m i
 assert sim.XLA_DETERMINISTIC_FLAG in os.environ["XLA_FLAGS"].split()
 assert sim.make_deterministic("run_to_run") == 0  # nothing left to change; the flag not added twice
 assert os.environ["XLA_FLAGS"].split().count(sim.XLA_DETERMINISTIC_FLAG) == 1
+# in the mode, Warp models without graph capture (where Warp checks its record buffers for overflow)
+assert sim.mjx_model(sc, "warp").opt._impl.graph_mode == GraphMode.NONE
+assert sim.MjxEnv(sc, impl="warp").params.mx.opt._impl.graph_mode == GraphMode.NONE
+assert sim.make_deterministic("run_to_run", max_records=6, graph_capture=True) == n  # every module again
+assert wp.config.deterministic_max_records == 6
+assert all(m.options["deterministic_max_records"] == 6 for m in user_modules.values())
+assert sim.mjx_model(sc, "warp").opt._impl.graph_mode != GraphMode.NONE  # graph_capture keeps MJX's capture
+for bad in (-1, 2.5, True):
+    try:
+        sim.make_deterministic("run_to_run", max_records=bad)
+    except ValueError as e:
+        assert "max_records: allowed an integer >= 0" in str(e), e
+    else:
+        raise AssertionError(f"max_records {bad!r} was taken")
 
 @wp.kernel(module="unique")
 def later(x: wp.array(dtype=float)):  # a module made after the call (mujoco_warp makes some on first use)
@@ -382,9 +399,11 @@ except RuntimeError as e:
 
 def test_make_deterministic_sets_warp_modules_and_xla_flag(tmp_path):
     """sim.make_deterministic gives every Warp module, those made before the call and after, Warp's
-    deterministic mode, adds XLA's flag (which this XLA accepts), refuses a bad mode by name, and refuses once
+    deterministic mode and record bound, adds XLA's flag (which this XLA accepts), makes MJX Warp's models
+    without CUDA-graph capture (unless asked to keep it), refuses a bad mode or bound by name, and refuses once
     JAX's backend runs without the flag (too late for XLA to read it). In child processes: both are
-    process-wide. (That the mode leaves a CPU run bit-equal was checked once, benchmarks/README.md.)"""
+    process-wide. (That the mode and the capture's absence leave a CPU run bit-equal was checked with
+    benchmarks/determinism.py, benchmarks/README.md.)"""
     pytest.importorskip("warp", reason="warp-lang is not installed (pip install -e '.[test]' installs it)")
     import subprocess
     import sys

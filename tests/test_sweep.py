@@ -351,7 +351,8 @@ def test_code_version_names_the_commit_and_a_dirty_tree(tmp_path, monkeypatch):
 
 def test_sweep_cli_deterministic_mode_reaches_the_run_note(tmp_path):
     """`dbpf sweep --deterministic` sets sim.make_deterministic's mode before JAX starts (else it would raise) and
-    the run's note records it; a shard with no scene group runs no trial. In a child process: the mode is
+    the run's note records it, with --deterministic-max-records's bound (refused without the mode); a shard with no
+    scene group runs no trial. In a child process: the mode is
     process-wide."""
     pytest.importorskip("warp", reason="warp-lang is not installed (pip install -e '.[test]' installs it)")
     import os
@@ -370,3 +371,14 @@ def test_sweep_cli_deterministic_mode_reaches_the_run_note(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "dbpf_jax.cli", "sweep", "table3", "--db", str(db), "--deterministic",
                           "always"], capture_output=True, text=True, timeout=300, env=env)
     assert bad.returncode == 2 and "--deterministic: invalid choice: 'always'" in bad.stderr
+    db2 = tmp_path / "e.sqlite"  # a record bound reaches Warp's modules' options and the note
+    out = subprocess.run([sys.executable, "-m", "dbpf_jax.cli", "sweep", "table3", "--db", str(db2), "--backend",
+                          "mjx", "--mjx-impl", "warp", "--deterministic", "--deterministic-max-records", "8", "--shard",
+                          "7/8", "--no-progress"], capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    with ResultStore(str(db2)) as s:
+        assert [r["note"].split(", ", 1)[1] for r in s.runs()] == ["deterministic run_to_run (max records 8)"]
+    lone = subprocess.run([sys.executable, "-m", "dbpf_jax.cli", "sweep", "table3", "--db", str(db2),
+                           "--deterministic-max-records", "8"], capture_output=True, text=True, timeout=300, env=env)
+    assert lone.returncode != 0 and "--deterministic-max-records: allowed an integer >= 0, and only with " \
+        "--deterministic; got 8" in lone.stderr

@@ -38,7 +38,12 @@ def add_arguments(p):
                    default=None,
                    help="MJX on a GPU: run MJX Warp's atomics and XLA's programs in a fixed order, so a trial repeats "
                         "bit for bit run to run (sim.make_deterministic; slower, and Warp compiles its kernels again); "
-                        "recorded in the run's note. A CPU is deterministic already")
+                        "recorded in the run's note. Experimental: on an H100 with Warp's graph capture it ran the "
+                        "physics 15x slower and broke half the episodes (benchmarks/README.md); MJX Warp then runs "
+                        "without graph capture. A CPU is deterministic already")
+    p.add_argument("--deterministic-max-records", type=int, default=0, metavar="N",
+                   help="with --deterministic: records a Warp thread may write per atomic site (Warp's "
+                        "deterministic_max_records; default 0, Warp's static bound)")
     p.add_argument("--max-trials", type=int, default=None,
                    help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
                         "call; the rest follow into the same database)")
@@ -71,10 +76,13 @@ def _only(cfg, field: str, arg, conv, flag: str | None = None):
 def main(args) -> int:
     import dataclasses
 
+    if args.deterministic_max_records < 0 or (args.deterministic_max_records and not args.deterministic):
+        raise SystemExit("--deterministic-max-records: allowed an integer >= 0, and only with --deterministic; "
+                         f"got {args.deterministic_max_records}")
     if args.deterministic:  # before JAX's first computation (XLA reads its flags once)
         from dbpf_jax.sim import make_deterministic
 
-        make_deterministic(args.deterministic)
+        make_deterministic(args.deterministic, max_records=args.deterministic_max_records)
     from dbpf_jax.loop import log_to_stderr
 
     log_to_stderr()  # the MJX batches' wall times
@@ -117,7 +125,8 @@ def main(args) -> int:
                                                        share_arrangements=not args.arrangements_apart)
     if backend == "mjx" and args.mjx_impl == "warp":
         backend = "mjx-warp"
-    runner.deterministic = args.deterministic  # how the episodes ran, for the run's note (not a setting)
+    runner.deterministic = (f"{args.deterministic} (max records {args.deterministic_max_records})"
+                            if args.deterministic_max_records else args.deterministic)  # how the episodes ran, for the run's note (not a setting)
     from dbpf_jax.sweep import SettingsChanged, run_sweep
 
     try:
