@@ -4,9 +4,10 @@ Physics only (env_throughput.py's scene: middle bin, 11 cluttered objects, 8 cm/
 each of --modes runs in a child process of its own (the mode is process-wide), from the same resets, for --ticks
 control ticks, and saves its final state; then every pair of runs is compared leaf by leaf (the leaves not
 bit-equal, the largest difference of the objects' positions) and each run's env-steps/s is reported (compile
-apart, blocked on the output), so the mode's cost in physics is here too. On a GPU two runs without the mode part
-(the atomics' order); with it they should be bit-equal. On a CPU all are (checked 2026-12-24: 25 ticks, 5 objects),
-but Warp applies the mode on CUDA devices only, so that shows the plumbing alone.
+apart, blocked on the output), so the mode's cost in physics is here too; mode "xla" sets XLA's half of it alone.
+On a GPU two runs without the mode part (the atomics' order); with it they should be bit-equal. On a CPU all are
+(checked 2026-12-24: 25 ticks, 5 objects), but Warp applies the mode on CUDA devices only, so that shows the
+plumbing alone.
 
 In the mode MJX Warp runs without CUDA-graph capture (sim.mjx_model: Warp checks its deterministic buffers for
 overflow only outside a capture); --graph-capture keeps the capture, as the H100 run of 2026-12-24 had it (15x
@@ -30,14 +31,18 @@ from pathlib import Path
 
 import numpy as np
 
-MODES = ("off", "run_to_run", "gpu_to_gpu")
+MODES = ("off", "xla", "run_to_run", "gpu_to_gpu")  # xla: XLA's flag alone (sim.XLA_DETERMINISTIC_FLAG), no Warp mode
 
 
 def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records: int = 0,
           graph_capture: bool = False) -> None:
     """One run in this process: the mode first (before JAX starts), then the physics; its state to `out` (.npz)
     and its timing to `out`.json."""
-    if mode != "off":
+    if mode == "xla":  # what XLA's half of the mode costs and changes, apart from Warp's
+        from dbpf_jax.sim import XLA_DETERMINISTIC_FLAG
+
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_DETERMINISTIC_FLAG}".strip()
+    elif mode != "off":
         from dbpf_jax.sim import make_deterministic
 
         make_deterministic(mode, max_records=max_records, graph_capture=graph_capture)

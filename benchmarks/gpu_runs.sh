@@ -30,7 +30,8 @@
 #   determinism  sim.make_deterministic on the GPU (DET_PARTS): physics across processes with and without it
 #             (bit-equal?), the batching check in the mode, the closed loop's rate with and without it.
 #             DETERMINISTIC=run_to_run|gpu_to_gpu also runs every sweep (dbpf sweep --deterministic), the groups and
-#             the batching stage in the mode
+#             the batching stage in the mode (experimental: on an H100, under MJX Warp's graph capture, it ran the
+#             physics 15x slower and broke half the episodes; it now runs without the capture, untried on a GPU)
 #   compile   benchmarks/compile_probe.py: the contact check's compile time at 512 and 8,192 episodes by how its points enter
 #   freeze    benchmarks/done_ticks.py --backend mjx: a done episode stays frozen; the controller group-ticks skipped
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
@@ -475,9 +476,13 @@ PY
         ${BATCHING_ARGS:-} 2>&1 | grep -E '^\{|Error|Traceback' ;;
     determinism)  # sim.make_deterministic on the GPU (mode DETERMINISTIC, default run_to_run), in $OUT/determinism/,
       # DET_PARTS (default "physics batching loop"; each about 3-4 min on a fresh machine, so two calls there):
-      # physics: benchmarks/determinism.py, MJX Warp's physics in four processes (off, off, the mode, the mode) at
-      #   DET_PHYS_BATCH episodes (default 1024), 100 ticks: bit-equal across processes with the mode, not without?
-      #   and its env-steps/s with and without (determinism.json)
+      # physics: benchmarks/determinism.py, MJX Warp's physics in a process each of DET_MODES (default "off,off,
+      #   MODE,MODE"; "xla": XLA's flag alone) at DET_PHYS_BATCH episodes (default 1024), 100 ticks: bit-equal
+      #   across processes with the mode, not without? and its env-steps/s with and without (determinism.json).
+      #   In the mode MJX Warp runs without CUDA-graph capture (sim.put_mjx_model; DET_GRAPH_CAPTURE=1 keeps it);
+      #   DET_MAX_RECORDS=N raises Warp's per-thread record bound. On a fresh H100 (2026-12-24 22:19) the first
+      #   off process took 184 s (Warp's kernels 156 s), the first in the mode 426 s (386 s): there give the
+      #   physics two calls, DET_MODES=off,off,xla with the warp stage, then DET_MODES=MODE,MODE
       # batching: arrangement_batching.py --repeat in the mode: does a batch now repeat bit for bit within a process,
       #   and is a mixed batch's episode then bit-equal to its own cell's, as on the CPU? (arrangement_batching.json)
       # loop: closed_loop.py --full at DET_BATCH episodes (default 1024), DET_TICKS ticks (default 50, one timed
@@ -488,8 +493,9 @@ PY
       for part in ${DET_PARTS:-physics batching loop}; do
         case $part in
           physics)
-            python3 benchmarks/determinism.py --out "$OUT/determinism" --modes "off,off,$mode,$mode" \
-              --batch "${DET_PHYS_BATCH:-1024}" --ticks 100 >> "$OUT/determinism/determinism.log" 2>&1 ;;
+            python3 benchmarks/determinism.py --out "$OUT/determinism" --modes "${DET_MODES:-off,off,$mode,$mode}" \
+              --batch "${DET_PHYS_BATCH:-1024}" --ticks 100 --max-records "${DET_MAX_RECORDS:-0}" \
+              ${DET_GRAPH_CAPTURE:+--graph-capture} >> "$OUT/determinism/determinism.log" 2>&1 ;;
           batching)
             python3 benchmarks/arrangement_batching.py --out "$OUT/determinism" --repeat --deterministic "$mode" \
               ${BATCHING_ARGS:-} >> "$OUT/determinism/determinism.log" 2>&1 ;;
