@@ -107,6 +107,8 @@
 # .warpcache/warp_cache.tar.xz (15.2 MB), which does not fit beside call 1's or call 2's carry (65.3 MB with the
 # 14.1 MB tree): carry it in a call of its own, [".warpcache", ".gpu"] with `bash benchmarks/gpu_runs.sh` (it only
 # unpacks), between calls 2 and 3.
+# On 2026-12-24 22:53 a fresh H100 (308 s left) ran the install and `MJX_IMPL=jax PROFILE_TRACE=1 PROFILE_BATCH=1
+# LOOP_BATCHES=none gpu_runs.sh profile` (one episode's tick traced, no Warp: carry .whl .gl .gpu only) in 139 s.
 # On 2026-12-24 08:56 a fresh H200 (839 s left) took the install, the part's copy and the cache's unpacking in
 # 98 s of device time with its start, and was taken back during `warp grid` (334 s charged, nothing returned).
 # On 2026-12-24 13:56 a fresh H100: `GRID_SHARDS="1 3 6" GRID_MEM_FRACTION=0.085 grid` 476 s, six of the ten
