@@ -334,7 +334,9 @@ for stage in "$@"; do
       # also traces the controller and the env step per XLA op (loop_profile.py --trace: busy share, top ops by source)
       # PROFILE_BATCH=8192 PROFILE_GROUP=512: the parts at that batch, the controller and the ray cast in the loop's
       # live groups (each part's compile time and memory plan there); LOOP_BATCHES=none skips closed_loop.py
+      # PROFILE_VARIANT=NAME: the controller in that form of benchmarks/_variants.py
       python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" ${PROFILE_TRACE:+--trace} \
+        ${PROFILE_VARIANT:+--variant $PROFILE_VARIANT} \
         ${PROFILE_BATCH:+--batch $PROFILE_BATCH} ${PROFILE_GROUP:+--controller-group $PROFILE_GROUP} --out "$OUT" \
         > "$OUT/profile.log" 2>&1
       [ "${LOOP_BATCHES:-}" = none ] \

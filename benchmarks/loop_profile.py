@@ -14,6 +14,7 @@ how many ops a call runs, and which ops and source lines the time is in (`traces
     python benchmarks/loop_profile.py --out DIR --full --mjx-impl warp    # the same on MuJoCo Warp
     python benchmarks/loop_profile.py --out DIR --full --mjx-impl warp --trace    # and where the time goes, per op
     python benchmarks/loop_profile.py --out DIR --full --batch 8192 --controller-group 512    # the grouped parts
+    python benchmarks/loop_profile.py --out DIR --full --batch 1 --trace --variant spd_unrolled    # a candidate form
 
 With --controller-group the controller step and the ray cast run in the loop's live groups (`grouped_vmap`), so each
 part's compile time and memory plan are those of the loop's program at that batch and group.
@@ -35,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+import _variants  # noqa: E402
 from _timing import timed  # noqa: E402
 from _trace import op_profile  # noqa: E402
 from dbpf_jax import agent, loop, sensors, sim, task  # noqa: E402
@@ -154,15 +156,22 @@ def main(argv=None):
     ap.add_argument("--trace", action="store_true", help="also trace the controller and env step per XLA op")
     ap.add_argument("--controller-group", type=int, default=None,
                     help="the controller step and the ray cast in the loop's live groups of this many episodes")
+    ap.add_argument("--variant", default="base",
+                    help="the controller's form: base (as committed) or candidates of _variants.py joined by '+'")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
+    try:
+        _variants.apply(a.variant)
+    except ValueError as e:
+        raise SystemExit(f"--{e}")
     if a.full:
         cell, lc, B, reps = Cell("middle", 11, "cluttered", "constant", 0.08), loop.LoopConfig.quality("full"), 500, 5
     else:
         cell, lc, B, reps = Cell("middle", 1, "cluttered", "constant", 0.08), loop.LoopConfig.quality("fast"), 2, 2
     B, reps = a.batch or B, a.reps or reps
     lc = dataclasses.replace(lc, mjx_impl=a.mjx_impl)
-    out = dict(profile(loop.Episodes(cell, "mjx", lc), B, reps, a.trace, a.controller_group), mjx_impl=a.mjx_impl)
+    out = dict(profile(loop.Episodes(cell, "mjx", lc), B, reps, a.trace, a.controller_group), mjx_impl=a.mjx_impl,
+               variant=a.variant)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "loop_profile.json").write_text(json.dumps(out, indent=1))
     print(json.dumps({k: v for k, v in out.items() if k not in ("rows", "traces")}))

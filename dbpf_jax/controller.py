@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dbpf_jax import collision, costs, mppi, robot
+from dbpf_jax import collision, costs, linalg, mppi, robot
 from dbpf_jax.costs import CostWeights
 from dbpf_jax.robot import Panda
 
@@ -178,7 +178,7 @@ def task_noise_map(panda: Panda, q: jax.Array, linear: float, null: float, dampi
     """(7, 13) noise map of ControllerConfig.task_noise at joints q: [J^+ diag(linear x3, 1 x3), null N], with
     J^+ = J^T (J J^T + damping I)^-1 the damped pseudo-inverse of the tool Jacobian and N = I - J^+ J."""
     J = robot.jacobian(panda, q)
-    Jp = J.T @ jnp.linalg.inv(J @ J.T + damping * jnp.eye(6, dtype=J.dtype))  # (7, 6)
+    Jp = J.T @ linalg.inv(J @ J.T + damping * jnp.eye(6, dtype=J.dtype))  # (7, 6)
     S = jnp.asarray([linear] * 3 + [1.0] * 3, J.dtype)
     N = jnp.eye(7, dtype=J.dtype) - Jp @ J
     return jnp.concatenate([Jp * S[None], null * N], axis=1)

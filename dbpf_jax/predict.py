@@ -19,6 +19,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from dbpf_jax import linalg
+
 
 @dataclasses.dataclass(frozen=True)
 class KalmanConfig:
@@ -145,7 +147,7 @@ def _fuse(state: KFState, z: jax.Array) -> KFState:
     innov = z - H @ state.x
     innov = innov.at[2].set(wrap_angle(innov[2]))
     S = H @ state.P @ H.T + R  # (3, 3)
-    K = jnp.linalg.solve(S, H @ state.P).T  # (6, 3), P symmetric
+    K = linalg.solve(S, H @ state.P).T  # (6, 3), P symmetric
     x = state.x + K @ innov
     IKH = jnp.eye(6) - K @ H
     P = IKH @ state.P @ IKH.T + K @ R @ K.T  # Joseph form
@@ -184,7 +186,7 @@ def update(state: KFState, z: jax.Array, has_measurement: jax.Array, dt: jax.Arr
     H = measurement_matrix(c)[:2]
     e = z[:2] - H @ x_pred
     S_xy = H @ P_pred @ H.T + c.sigma_pos**2 * jnp.eye(2)
-    nis = e @ jnp.linalg.solve(S_xy, e)
+    nis = e @ linalg.solve(S_xy, e)
     maneuver = good & state.initialized & (c.maneuver_nis > 0) & (nis > c.maneuver_nis)
     F_b, _ = transition(dt + c.latency, c)
     bump = F_b @ jnp.diag(jnp.array([0.0, 0.0, 0.0, 1.0, 1.0, 0.0]) * c.maneuver_vel_std**2) @ F_b.T

@@ -1,0 +1,59 @@
+"""The controller's small symmetric positive-definite solves, in the form each caller looks up at trace time.
+
+Three solves run in every controller step: the damped pseudo-inverse's (J J^T + damping I)^-1 (6 x 6,
+controller.task_noise_map), the Kalman gain's S^-1 (3 x 3, predict._fuse) and the gate's S_xy^-1 (2 x 2,
+predict's normalised innovation). `solve` and `inv` are jnp.linalg's (LU with pivoting): the committed program.
+On a GPU each is a cuSOLVER getrf call with its triangular solves and pivot permutation outside XLA's fused
+kernels and command buffers: at one episode on an H100 they were 42 of the step's 235 kernel executions (three
+LU factorisations of 7 kernels, six triangular solves of 3, three pivot permutations), with the command buffers
+between them launched apart (benchmarks/README.md, "one episode's controller step 18-33 % busy").
+
+`solve_unrolled` / `inv_unrolled` are the same solves by a Cholesky factorisation unrolled while tracing (n <= 6:
+a few dozen scalar multiply-adds and n square roots), elementwise ops XLA fuses with their neighbours, no custom
+call. They agree with LU to float32 rounding, not bit for bit (another order of operations), so they enter as a
+candidate (benchmarks/_variants.py `spd_unrolled`) to be timed on a GPU first. For a matrix that is not positive
+definite (NaN input, or a negative pivot) they give NaN, as LU gives NaN or inf for a singular or NaN one.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+solve = jnp.linalg.solve  # (A (n, n), B (n,) or (n, m)) -> A^-1 B; the committed form
+inv = jnp.linalg.inv  # A (n, n) -> A^-1; the committed form
+
+
+def cholesky_unrolled(A: jax.Array) -> list[list[jax.Array | None]]:
+    """Lower Cholesky factor of a symmetric positive-definite A (n, n), as n x n scalars (None above the diagonal),
+    L L^T = A, from A's lower triangle."""
+    n = A.shape[-1]
+    L: list[list[jax.Array | None]] = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = jnp.sqrt(A[j, j] - sum((L[j][k] * L[j][k] for k in range(j)), jnp.zeros((), A.dtype)))
+        L[j][j] = d
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), A.dtype))) / d
+    return L
+
+
+def solve_unrolled(A: jax.Array, B: jax.Array) -> jax.Array:
+    """A^-1 B for a symmetric positive-definite A (n, n) and B (n,) or (n, m): Cholesky, then forward and back
+    substitution, unrolled."""
+    n = A.shape[-1]
+    if A.shape != (n, n) or B.shape[0] != n or B.ndim > 2:
+        raise ValueError(f"solve_unrolled: A must be (n, n) and B (n,) or (n, m); got {A.shape}, {B.shape}")
+    L = cholesky_unrolled(A)
+    rows = [B[i] for i in range(n)]
+    y: list[jax.Array] = []
+    for i in range(n):  # L y = B
+        y.append((rows[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros_like(rows[i]))) / L[i][i])
+    x: list[jax.Array | None] = [None] * n
+    for i in reversed(range(n)):  # L^T x = y
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(y[i]))) / L[i][i]
+    return jnp.stack(x)
+
+
+def inv_unrolled(A: jax.Array) -> jax.Array:
+    """A^-1 of a symmetric positive-definite A (n, n) (solve_unrolled of the identity)."""
+    return solve_unrolled(A, jnp.eye(A.shape[-1], dtype=A.dtype))
