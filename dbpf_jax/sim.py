@@ -235,7 +235,7 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
         flag is set, all that MJX's JAX implementation needs).
 
     Raises:
-        ValueError: `mode` is not one of DETERMINISTIC_MODES, or `max_records` is negative.
+        ValueError: `mode` is not one of DETERMINISTIC_MODES, or `max_records` not an integer >= 0.
         RuntimeError: JAX's backends have started without XLA's flag in XLA_FLAGS (too late to add it).
     """
     import os

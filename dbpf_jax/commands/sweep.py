@@ -125,8 +125,9 @@ def main(args) -> int:
                                                        share_arrangements=not args.arrangements_apart)
     if backend == "mjx" and args.mjx_impl == "warp":
         backend = "mjx-warp"
+    # how the episodes ran, for the run's note (not a setting)
     runner.deterministic = (f"{args.deterministic} (max records {args.deterministic_max_records})"
-                            if args.deterministic_max_records else args.deterministic)  # how the episodes ran, for the run's note (not a setting)
+                            if args.deterministic_max_records else args.deterministic)
     from dbpf_jax.sweep import SettingsChanged, run_sweep
 
     try:
