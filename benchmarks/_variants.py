@@ -15,8 +15,9 @@ with a line in benchmarks/README.md; a test beside each checks its floats agains
 Pending (2026-12-24 22:19): `spd_unrolled`, the controller's three small SPD solves (dbpf_jax.linalg) by an
 unrolled Cholesky instead of cuSOLVER's LU, to shorten one episode's launch chain; its floats agree with the
 library's to float32 rounding, not to the last bit, so its A/B on the GPU compares latency, and its test checks
-the values against NumPy's. Before it no candidate was pending. Since 2026-12-23 23:15 the library picks its form by platform (collision.self_distance_xyz:
-the rows on the CPU, the chain elsewhere; costs.link_frames: the scan on the CPU, the unrolled chain elsewhere), and
+the values against NumPy's. Before it no candidate was pending.
+
+Since 2026-12-23 23:15 the library picks its form by platform (collision.self_distance_xyz: the rows on the CPU, the chain elsewhere; costs.link_frames: the scan on the CPU, the unrolled chain elsewhere), and
 the variants force one form on every platform: `rows_scan` is the program before the 2026-12-23 20:25 move (the GPU
 A/B of the closed loop, `LOOP_VARIANTS="base rows_scan" gpu_runs.sh warp loopvar`, and of one episode's MPPI step,
 `MPPI_VARIANTS="base rows_scan" gpu_runs.sh mppi`), `rows` and `scan` its halves; `chain+unrolled` is the GPU's

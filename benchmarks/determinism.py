@@ -4,7 +4,8 @@ Physics only (env_throughput.py's scene: middle bin, 11 cluttered objects, 8 cm/
 each of --modes runs in a child process of its own (the mode is process-wide), from the same resets, for --ticks
 control ticks, and saves its final state; then every pair of runs is compared leaf by leaf (the leaves not
 bit-equal, the largest difference of the objects' positions) and each run's env-steps/s is reported (compile
-apart, blocked on the output), so the mode's cost in physics is here too; mode "xla" sets XLA's half of it alone.
+apart, blocked on the output), so the mode's cost in physics is here too; mode "xla" sets XLA's half of it alone,
+"nocapture" runs MJX Warp without graph capture and no mode (the capture's share of the cost).
 On a GPU two runs without the mode part (the atomics' order); with it they should be bit-equal. On a CPU all are
 (checked 2026-12-24: 25 ticks, 5 objects), but Warp applies the mode on CUDA devices only, so that shows the
 plumbing alone.
@@ -31,7 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-MODES = ("off", "xla", "run_to_run", "gpu_to_gpu")  # xla: XLA's flag alone (sim.XLA_DETERMINISTIC_FLAG), no Warp mode
+# xla: XLA's flag alone (sim.XLA_DETERMINISTIC_FLAG), no Warp mode; nocapture: neither, MJX Warp without CUDA-graph
+# capture (as the mode runs it): the capture's share of the mode's cost
+MODES = ("off", "xla", "nocapture", "run_to_run", "gpu_to_gpu")
 
 
 def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records: int = 0,
@@ -42,6 +45,10 @@ def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records
         from dbpf_jax.sim import XLA_DETERMINISTIC_FLAG
 
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_DETERMINISTIC_FLAG}".strip()
+    elif mode == "nocapture":  # what running without the capture costs, apart from the mode
+        from dbpf_jax.sim import DETERMINISTIC
+
+        DETERMINISTIC["graph_capture"] = False
     elif mode != "off":
         from dbpf_jax.sim import make_deterministic
 
@@ -77,7 +84,8 @@ def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records
     dev = jax.devices()[0]
     Path(out + ".json").write_text(json.dumps(dict(
         mode=mode, graph_mode=p.mx.opt._impl.graph_mode.name,
-        max_records=max_records, device=f"{dev.platform}:{dev.device_kind}", compile_s=compile_s, first_run_s=run_s,
+        max_records=sim.DETERMINISTIC["max_records"], device=f"{dev.platform}:{dev.device_kind}",
+        compile_s=compile_s, first_run_s=run_s,
         run_s=timed_s, env_steps_per_s=batch * ticks * p.substeps / timed_s,
         unstable=int(np.asarray(st.tick.metrics.unstable).sum()))))
 

@@ -334,7 +334,8 @@ for stage in "$@"; do
       # also traces the controller and the env step per XLA op (loop_profile.py --trace: busy share, top ops by source)
       # PROFILE_BATCH=8192 PROFILE_GROUP=512: the parts at that batch, the controller and the ray cast in the loop's
       # live groups (each part's compile time and memory plan there); LOOP_BATCHES=none skips closed_loop.py
-      # PROFILE_VARIANT=NAME: the controller in that form of benchmarks/_variants.py
+      # PROFILE_VARIANT=NAME: the parts' controller in that form of benchmarks/_variants.py (loop_profile.py only:
+      # closed_loop.py after it runs the committed form; LOOP_BATCHES=none skips it)
       python3 benchmarks/loop_profile.py --full --mjx-impl "$(mjx_impl)" ${PROFILE_TRACE:+--trace} \
         ${PROFILE_VARIANT:+--variant $PROFILE_VARIANT} \
         ${PROFILE_BATCH:+--batch $PROFILE_BATCH} ${PROFILE_GROUP:+--controller-group $PROFILE_GROUP} --out "$OUT" \
@@ -483,8 +484,9 @@ PY
       # physics: benchmarks/determinism.py, MJX Warp's physics in a process each of DET_MODES (default "off,off,
       #   MODE,MODE"; "xla": XLA's flag alone) at DET_PHYS_BATCH episodes (default 1024), 100 ticks: bit-equal
       #   across processes with the mode, not without? and its env-steps/s with and without (determinism.json).
-      #   In the mode MJX Warp runs without CUDA-graph capture (sim.put_mjx_model; DET_GRAPH_CAPTURE=1 keeps it);
-      #   DET_MAX_RECORDS=N raises Warp's per-thread record bound. On a fresh H100 (2026-12-24 22:19) the first
+      #   In the mode MJX Warp runs without CUDA-graph capture (sim.put_mjx_model; DET_GRAPH_CAPTURE=1 keeps it;
+      #   the mode "nocapture" drops the capture without the mode); DET_MAX_RECORDS=N raises Warp's per-thread
+      #   record bound (the physics part only; batching and loop run at Warp's static bound). On a fresh H100 (2026-12-24 22:19) the first
       #   off process took 184 s (Warp's kernels 156 s), the first in the mode 426 s (386 s): there give the
       #   physics two calls, DET_MODES=off,off,xla with the warp stage, then DET_MODES=MODE,MODE
       # batching: arrangement_batching.py --repeat in the mode: does a batch now repeat bit for bit within a process,
@@ -499,7 +501,7 @@ PY
           physics)
             python3 benchmarks/determinism.py --out "$OUT/determinism" --modes "${DET_MODES:-off,off,$mode,$mode}" \
               --batch "${DET_PHYS_BATCH:-1024}" --ticks 100 --max-records "${DET_MAX_RECORDS:-0}" \
-              ${DET_GRAPH_CAPTURE:+--graph-capture} >> "$OUT/determinism/determinism.log" 2>&1 ;;
+              $([ "${DET_GRAPH_CAPTURE:-0}" = 1 ] && echo --graph-capture) >> "$OUT/determinism/determinism.log" 2>&1 ;;
           batching)
             python3 benchmarks/arrangement_batching.py --out "$OUT/determinism" --repeat --deterministic "$mode" \
               ${BATCHING_ARGS:-} >> "$OUT/determinism/determinism.log" 2>&1 ;;

@@ -12,7 +12,8 @@ between them launched apart (benchmarks/README.md, "one episode's controller ste
 a few dozen scalar multiply-adds and n square roots), elementwise ops XLA fuses with their neighbours, no custom
 call. They agree with LU to float32 rounding, not bit for bit (another order of operations), so they enter as a
 candidate (benchmarks/_variants.py `spd_unrolled`) to be timed on a GPU first. For a matrix that is not positive
-definite (NaN input, or a negative pivot) they give NaN, as LU gives NaN or inf for a singular or NaN one.
+definite they give NaN (a negative pivot, NaN input) or inf (a zero pivot), as LU gives NaN or inf for a singular
+or NaN one.
 """
 
 from __future__ import annotations
@@ -39,10 +40,12 @@ def cholesky_unrolled(A: jax.Array) -> list[list[jax.Array | None]]:
 
 def solve_unrolled(A: jax.Array, B: jax.Array) -> jax.Array:
     """A^-1 B for a symmetric positive-definite A (n, n) and B (n,) or (n, m): Cholesky, then forward and back
-    substitution, unrolled."""
-    n = A.shape[-1]
-    if A.shape != (n, n) or B.shape[0] != n or B.ndim > 2:
+    substitution, unrolled. Only A's lower triangle is read (a non-symmetric A is taken as the symmetric matrix of
+    its lower triangle), and gradients reach only that triangle; the controller's matrices are symmetric and nothing
+    differentiates through them."""
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim not in (1, 2) or B.shape[0] != A.shape[0]:
         raise ValueError(f"solve_unrolled: A must be (n, n) and B (n,) or (n, m); got {A.shape}, {B.shape}")
+    n = A.shape[0]
     L = cholesky_unrolled(A)
     rows = [B[i] for i in range(n)]
     y: list[jax.Array] = []

@@ -174,15 +174,16 @@ def mjx_model(sc: scene.Scene, impl: str = "jax"):
 def put_mjx_model(m, impl: str = "jax"):
     """mjx.put_model of an MjModel (mjx_host_model's), on MJX's `impl`.
 
-    On Warp in make_deterministic's mode, without CUDA-graph capture unless the mode was asked to keep it
-    (`DETERMINISTIC["graph_capture"]`): Warp checks its deterministic record buffers for overflow only outside a
-    capture, so under MJX Warp's default capture (GraphMode.WARP on a GPU) an overflow would drop records
-    silently; without it the overflow raises, naming the kernel.
+    On Warp, without CUDA-graph capture where `DETERMINISTIC["graph_capture"]` is False, as make_deterministic
+    sets it unless asked to keep the capture: Warp checks its deterministic record buffers for overflow only
+    outside a capture, so under MJX Warp's default capture (GraphMode.WARP on a GPU) an overflow would drop records
+    silently; without it the overflow raises, naming the kernel. (Set False without the mode, it times the
+    capture's absence alone: benchmarks/determinism.py's mode "nocapture".)
     """
     from mujoco import mjx
 
     kw = {}
-    if impl == "warp" and DETERMINISTIC["mode"] and not DETERMINISTIC["graph_capture"]:
+    if impl == "warp" and not DETERMINISTIC["graph_capture"]:
         from mujoco.mjx.warp.types import GraphMode
 
         kw["graph_mode"] = GraphMode.NONE
@@ -195,8 +196,9 @@ def is_warp(p: Params) -> bool:
 
 DETERMINISTIC_MODES = ("run_to_run", "gpu_to_gpu")
 XLA_DETERMINISTIC_FLAG = "--xla_gpu_exclude_nondeterministic_ops=true"
-# make_deterministic's settings in this process (mode None: not called); mjx_model reads them
-DETERMINISTIC: dict = {"mode": None, "max_records": 0, "graph_capture": False}
+# make_deterministic's settings in this process (mode None: not called; graph_capture: MJX Warp's CUDA-graph
+# capture kept, MJX's default); put_mjx_model reads graph_capture
+DETERMINISTIC: dict = {"mode": None, "max_records": 0, "graph_capture": True}
 
 
 def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_capture: bool = False) -> int:
@@ -238,12 +240,18 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
         ValueError: `mode` is not one of DETERMINISTIC_MODES, or `max_records` not an integer >= 0.
         RuntimeError: JAX's backends have started without XLA's flag in XLA_FLAGS (too late to add it).
     """
+    import operator
     import os
 
     if mode not in DETERMINISTIC_MODES:
         raise ValueError(f"mode: allowed one of {DETERMINISTIC_MODES}; got {mode!r}")
-    if isinstance(max_records, bool) or not isinstance(max_records, int) or max_records < 0:
+    try:  # an int or a NumPy integer, as Warp takes it; not a bool
+        n = -1 if isinstance(max_records, bool) else operator.index(max_records)
+    except TypeError:
+        n = -1
+    if n < 0:
         raise ValueError(f"max_records: allowed an integer >= 0; got {max_records!r}")
+    max_records = n
     from jax._src import xla_bridge
 
     flags = os.environ.get("XLA_FLAGS", "")

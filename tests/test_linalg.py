@@ -33,8 +33,9 @@ def test_solve_and_inv_unrolled_match_numpy(n):
     np.testing.assert_allclose(np.asarray(linalg.inv_unrolled(A)) @ A, np.eye(n), atol=1e-5 * np.linalg.cond(A))
     batch = np.stack([_spd(rng, n) for _ in range(5)])  # vmapped, as in a batch of episodes
     got = jax.vmap(linalg.inv_unrolled)(batch)
+    cond = max(np.linalg.cond(a) for a in batch)
     np.testing.assert_allclose(np.einsum("bij,bjk->bik", np.asarray(got), batch),
-                               np.broadcast_to(np.eye(n), batch.shape), atol=1e-5 * max(np.linalg.cond(a) for a in batch))
+                               np.broadcast_to(np.eye(n), batch.shape), atol=1e-5 * cond)
 
 
 def test_unrolled_gives_nan_for_bad_input_and_names_bad_shapes():

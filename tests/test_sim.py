@@ -362,7 +362,13 @@ assert sim.make_deterministic("run_to_run", max_records=6, graph_capture=True) =
 assert wp.config.deterministic_max_records == 6
 assert all(m.options["deterministic_max_records"] == 6 for m in user_modules.values())
 assert sim.mjx_model(sc, "warp").opt._impl.graph_mode != GraphMode.NONE  # graph_capture keeps MJX's capture
-for bad in (-1, 2.5, True):
+@wp.kernel(module="unique")
+def later2(x: wp.array(dtype=float)):  # a module made after the call takes the bound from warp.config
+    x[0] = 2.0
+assert later2.module.options["deterministic_max_records"] == 6
+import numpy as np
+assert sim.make_deterministic("run_to_run", max_records=np.int64(6), graph_capture=True) == 0  # as Warp takes it
+for bad in (-1, 2.5, True, "3"):
     try:
         sim.make_deterministic("run_to_run", max_records=bad)
     except ValueError as e:

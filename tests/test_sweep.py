@@ -366,7 +366,7 @@ def test_sweep_cli_deterministic_mode_reaches_the_run_note(tmp_path):
                          capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     with ResultStore(str(db)) as s:
-        assert [r["note"].split(", ", 1)[1] for r in s.runs()] == ["deterministic run_to_run"]
+        assert [r["note"].split(", ", 1)[1] for r in s.runs()] == ["deterministic run_to_run (no graph capture)"]
         assert s.rows() == []
     bad = subprocess.run([sys.executable, "-m", "dbpf_jax.cli", "sweep", "table3", "--db", str(db), "--deterministic",
                           "always"], capture_output=True, text=True, timeout=300, env=env)
@@ -377,7 +377,7 @@ def test_sweep_cli_deterministic_mode_reaches_the_run_note(tmp_path):
                           "7/8", "--no-progress"], capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     with ResultStore(str(db2)) as s:
-        assert [r["note"].split(", ", 1)[1] for r in s.runs()] == ["deterministic run_to_run (max records 8)"]
+        assert [r["note"].split(", ", 1)[1] for r in s.runs()] == ["deterministic run_to_run (max records 8, no graph capture)"]
     lone = subprocess.run([sys.executable, "-m", "dbpf_jax.cli", "sweep", "table3", "--db", str(db2),
                            "--deterministic-max-records", "8"], capture_output=True, text=True, timeout=300, env=env)
     assert lone.returncode != 0 and "--deterministic-max-records: allowed an integer >= 0, and only with " \

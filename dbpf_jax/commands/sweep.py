@@ -125,9 +125,12 @@ def main(args) -> int:
                                                        share_arrangements=not args.arrangements_apart)
     if backend == "mjx" and args.mjx_impl == "warp":
         backend = "mjx-warp"
-    # how the episodes ran, for the run's note (not a setting)
-    runner.deterministic = (f"{args.deterministic} (max records {args.deterministic_max_records})"
-                            if args.deterministic_max_records else args.deterministic)
+    # how the episodes ran, for the run's note (not a setting); MJX Warp runs without graph capture in the mode
+    # since 2026-12-24 22:19 (before, a note said "deterministic MODE" alone)
+    runner.deterministic = args.deterministic and (
+        f"{args.deterministic} ("
+        + (f"max records {args.deterministic_max_records}, " if args.deterministic_max_records else "")
+        + "no graph capture)")
     from dbpf_jax.sweep import SettingsChanged, run_sweep
 
     try:
