@@ -486,9 +486,10 @@ PY
       #   across processes with the mode, not without? and its env-steps/s with and without (determinism.json).
       #   In the mode MJX Warp runs without CUDA-graph capture (sim.put_mjx_model; DET_GRAPH_CAPTURE=1 keeps it;
       #   the mode "nocapture" drops the capture without the mode); DET_MAX_RECORDS=N raises Warp's per-thread
-      #   record bound (the physics part only; batching and loop run at Warp's static bound). On a fresh H100 (2026-12-24 22:19) the first
-      #   off process took 184 s (Warp's kernels 156 s), the first in the mode 426 s (386 s): there give the
-      #   physics two calls, DET_MODES=off,off,nocapture,xla with the warp stage, then DET_MODES=MODE,MODE
+      #   record bound (the physics part only; batching and loop run at Warp's static bound). On a fresh H100
+      #   (2026-12-24 22:19) the first off process took 184 s (Warp's kernels 156 s), the first in the mode 426 s
+      #   (386 s): there give the physics two calls, DET_MODES=off,off,nocapture,xla with the warp stage, then
+      #   DET_MODES=MODE,MODE
       # batching: arrangement_batching.py --repeat in the mode: does a batch now repeat bit for bit within a process,
       #   and is a mixed batch's episode then bit-equal to its own cell's, as on the CPU? (arrangement_batching.json)
       # loop: closed_loop.py --full at DET_BATCH episodes (default 1024), DET_TICKS ticks (default 50, one timed
