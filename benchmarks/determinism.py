@@ -46,9 +46,9 @@ def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records
 
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_DETERMINISTIC_FLAG}".strip()
     elif mode == "nocapture":  # what running without the capture costs, apart from the mode
-        from dbpf_jax.sim import DETERMINISTIC
+        from dbpf_jax import sim
 
-        DETERMINISTIC["graph_capture"] = False
+        sim.WARP_GRAPH_CAPTURE = False
     elif mode != "off":
         from dbpf_jax.sim import make_deterministic
 
@@ -84,10 +84,17 @@ def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records
     dev = jax.devices()[0]
     Path(out + ".json").write_text(json.dumps(dict(
         mode=mode, graph_mode=p.mx.opt._impl.graph_mode.name,
-        max_records=sim.DETERMINISTIC["max_records"], device=f"{dev.platform}:{dev.device_kind}",
+        max_records=_max_records_in_effect(), device=f"{dev.platform}:{dev.device_kind}",
         compile_s=compile_s, first_run_s=run_s,
         run_s=timed_s, env_steps_per_s=batch * ticks * p.substeps / timed_s,
         unstable=int(np.asarray(st.tick.metrics.unstable).sum()))))
+
+
+def _max_records_in_effect() -> int:
+    """Warp's deterministic_max_records as this process runs (0 where the mode never set it)."""
+    import warp as wp
+
+    return int(wp.config.deterministic_max_records)
 
 
 def compare(a: str, b: str) -> dict:

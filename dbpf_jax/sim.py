@@ -174,8 +174,8 @@ def mjx_model(sc: scene.Scene, impl: str = "jax"):
 def put_mjx_model(m, impl: str = "jax"):
     """mjx.put_model of an MjModel (mjx_host_model's), on MJX's `impl`.
 
-    On Warp, without CUDA-graph capture where `DETERMINISTIC["graph_capture"]` is False, as make_deterministic
-    sets it unless asked to keep the capture: Warp checks its deterministic record buffers for overflow only
+    On Warp, without CUDA-graph capture where WARP_GRAPH_CAPTURE is False, as make_deterministic sets it unless
+    asked to keep the capture: Warp checks its deterministic record buffers for overflow only
     outside a capture, so under MJX Warp's default capture (GraphMode.WARP on a GPU) an overflow would drop records
     silently; without it the overflow raises, naming the kernel. (Set False without the mode, it times the
     capture's absence alone: benchmarks/determinism.py's mode "nocapture".)
@@ -183,7 +183,7 @@ def put_mjx_model(m, impl: str = "jax"):
     from mujoco import mjx
 
     kw = {}
-    if impl == "warp" and not DETERMINISTIC["graph_capture"]:
+    if impl == "warp" and not WARP_GRAPH_CAPTURE:
         from mujoco.mjx.warp.types import GraphMode
 
         kw["graph_mode"] = GraphMode.NONE
@@ -196,9 +196,8 @@ def is_warp(p: Params) -> bool:
 
 DETERMINISTIC_MODES = ("run_to_run", "gpu_to_gpu")
 XLA_DETERMINISTIC_FLAG = "--xla_gpu_exclude_nondeterministic_ops=true"
-# make_deterministic's settings in this process (mode None: not called; graph_capture: MJX Warp's CUDA-graph
-# capture kept, MJX's default); put_mjx_model reads graph_capture
-DETERMINISTIC: dict = {"mode": None, "max_records": 0, "graph_capture": True}
+# MJX Warp's CUDA-graph capture kept (MJX's default) by put_mjx_model; make_deterministic turns it off
+WARP_GRAPH_CAPTURE = True
 
 
 def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_capture: bool = False) -> int:
@@ -260,7 +259,8 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
             raise RuntimeError(f"make_deterministic: JAX's backends already started without {XLA_DETERMINISTIC_FLAG} "
                                "in XLA_FLAGS; call it before JAX's first computation, or set the flag in XLA_FLAGS")
         os.environ["XLA_FLAGS"] = f"{flags} {XLA_DETERMINISTIC_FLAG}".strip()
-    DETERMINISTIC.update(mode=mode, max_records=max_records, graph_capture=bool(graph_capture))
+    global WARP_GRAPH_CAPTURE
+    WARP_GRAPH_CAPTURE = bool(graph_capture)
     try:
         import warp as wp
     except ImportError:  # no MJX Warp in this environment: XLA's flag is all there is to set
