@@ -10,7 +10,7 @@ On a GPU two runs without the mode part (the atomics' order); with it they shoul
 (checked 2026-12-24: 25 ticks, 5 objects), but Warp applies the mode on CUDA devices only, so that shows the
 plumbing alone.
 
-In the mode MJX Warp runs without CUDA-graph capture (sim.mjx_model: Warp checks its deterministic buffers for
+In the mode MJX Warp runs without CUDA-graph capture (sim.put_mjx_model: Warp checks its deterministic buffers for
 overflow only outside a capture); --graph-capture keeps the capture, as the H100 run of 2026-12-24 had it (15x
 slower physics, half the episodes blown up, no repeat). --max-records N raises Warp's per-thread record bound
 (deterministic_max_records) where an overflow is reported.
@@ -42,9 +42,9 @@ def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records
     """One run in this process: the mode first (before JAX starts), then the physics; its state to `out` (.npz)
     and its timing to `out`.json."""
     if mode == "xla":  # what XLA's half of the mode costs and changes, apart from Warp's
-        from dbpf_jax.sim import XLA_DETERMINISTIC_FLAG
+        from dbpf_jax.sim import add_xla_deterministic_flag
 
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_DETERMINISTIC_FLAG}".strip()
+        add_xla_deterministic_flag()
     elif mode == "nocapture":  # what running without the capture costs, apart from the mode
         from dbpf_jax import sim
 
@@ -56,6 +56,7 @@ def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records
     import dataclasses
 
     import jax
+    import warp as wp  # its deterministic_max_records in effect, recorded (0 where the mode never set it)
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from env_throughput import SCENARIO, _hold
@@ -84,17 +85,10 @@ def child(mode: str, batch: int, ticks: int, objects: int, out: str, max_records
     dev = jax.devices()[0]
     Path(out + ".json").write_text(json.dumps(dict(
         mode=mode, graph_mode=p.mx.opt._impl.graph_mode.name,
-        max_records=_max_records_in_effect(), device=f"{dev.platform}:{dev.device_kind}",
+        max_records=int(wp.config.deterministic_max_records), device=f"{dev.platform}:{dev.device_kind}",
         compile_s=compile_s, first_run_s=run_s,
         run_s=timed_s, env_steps_per_s=batch * ticks * p.substeps / timed_s,
         unstable=int(np.asarray(st.tick.metrics.unstable).sum()))))
-
-
-def _max_records_in_effect() -> int:
-    """Warp's deterministic_max_records as this process runs (0 where the mode never set it)."""
-    import warp as wp
-
-    return int(wp.config.deterministic_max_records)
 
 
 def compare(a: str, b: str) -> dict:

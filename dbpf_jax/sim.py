@@ -216,7 +216,7 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
     mode did not repeat (benchmarks/README.md, "Warp's deterministic mode on an H100"). Warp sizes each atomic
     site's record buffer from a static bound (`max_records` per thread raises it; MuJoCo Warp's contact loops are
     data-dependent) and checks it for overflow only outside a graph capture, so an overflow there drops records
-    without a word. Hence mjx_model builds Warp models without graph capture in this mode (`graph_capture`
+    without a word. Hence put_mjx_model builds Warp models without graph capture in this mode (`graph_capture`
     True keeps it, to reproduce that run), where an overflow raises a RuntimeError naming the kernel.
 
     Call it before JAX's first computation (XLA reads its flags once, when its first backend starts) and before
@@ -239,26 +239,15 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
         ValueError: `mode` is not one of DETERMINISTIC_MODES, or `max_records` not an integer >= 0.
         RuntimeError: JAX's backends have started without XLA's flag in XLA_FLAGS (too late to add it).
     """
-    import operator
-    import os
+    import numbers
 
     if mode not in DETERMINISTIC_MODES:
         raise ValueError(f"mode: allowed one of {DETERMINISTIC_MODES}; got {mode!r}")
-    try:  # an int or a NumPy integer, as Warp takes it; not a bool
-        n = -1 if isinstance(max_records, bool) else operator.index(max_records)
-    except TypeError:
-        n = -1
-    if n < 0:
+    # an int or a NumPy integer, as Warp takes it; not a bool
+    if isinstance(max_records, bool) or not isinstance(max_records, numbers.Integral) or max_records < 0:
         raise ValueError(f"max_records: allowed an integer >= 0; got {max_records!r}")
-    max_records = n
-    from jax._src import xla_bridge
-
-    flags = os.environ.get("XLA_FLAGS", "")
-    if XLA_DETERMINISTIC_FLAG not in flags.split():
-        if xla_bridge.backends_are_initialized():
-            raise RuntimeError(f"make_deterministic: JAX's backends already started without {XLA_DETERMINISTIC_FLAG} "
-                               "in XLA_FLAGS; call it before JAX's first computation, or set the flag in XLA_FLAGS")
-        os.environ["XLA_FLAGS"] = f"{flags} {XLA_DETERMINISTIC_FLAG}".strip()
+    max_records = int(max_records)
+    add_xla_deterministic_flag()
     global WARP_GRAPH_CAPTURE
     WARP_GRAPH_CAPTURE = bool(graph_capture)
     try:
@@ -269,12 +258,30 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
 
     opts = {"deterministic": wp.DeterministicMode[mode.upper()], "deterministic_max_records": max_records}
     wp.config.deterministic, wp.config.deterministic_max_records = opts["deterministic"], max_records
-    n = 0
+    changed = 0
     for module in list(user_modules.values()):
         if any(module.options.get(k) != v for k, v in opts.items()):
             wp.set_module_options(opts, module=module)
-            n += 1
-    return n
+            changed += 1
+    return changed
+
+
+def add_xla_deterministic_flag() -> None:
+    """XLA's half of make_deterministic alone: XLA_DETERMINISTIC_FLAG into XLA_FLAGS, before JAX's backends start.
+
+    Raises:
+        RuntimeError: JAX's backends have started without the flag (XLA reads its flags once).
+    """
+    import os
+
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if XLA_DETERMINISTIC_FLAG not in flags.split():
+        if xla_bridge.backends_are_initialized():
+            raise RuntimeError(f"make_deterministic: JAX's backends already started without {XLA_DETERMINISTIC_FLAG} "
+                               "in XLA_FLAGS; call it before JAX's first computation, or set the flag in XLA_FLAGS")
+        os.environ["XLA_FLAGS"] = f"{flags} {XLA_DETERMINISTIC_FLAG}".strip()
 
 
 MESH_SPACING = 0.008  # m, sample spacing on the links' collision meshes for the contact check (robot_env_distances)
