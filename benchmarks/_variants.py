@@ -12,10 +12,9 @@ the committed program without a second copy of the tree on the device:
 trace time). The variant that wins on the GPU moves into dbpf_jax and leaves this file; one that loses is removed
 with a line in benchmarks/README.md; a test beside each checks its floats against the library's.
 
-Pending (2026-12-24 22:19): `spd_unrolled`, the controller's three small SPD solves (dbpf_jax.linalg) by an
-unrolled Cholesky instead of cuSOLVER's LU, to shorten one episode's launch chain; its floats agree with the
-library's to float32 rounding, not to the last bit, so its A/B on the GPU compares latency, and its test checks
-the values against NumPy's. Before it no candidate was pending.
+No candidate is pending. The last, `spd_unrolled` (the controller's three small SPD solves by an unrolled Cholesky
+instead of cuSOLVER's LU), won on one H100 on 2026-12-25 (one episode's MPPI step at K = 500 p50 1.30 / 1.28 ms
+against 1.02 / 1.04 ms, alternating processes) and is dbpf_jax.linalg's form since.
 
 Since 2026-12-23 23:15 the library picks its form by platform (collision.self_distance_xyz: the rows on the CPU, the chain elsewhere; costs.link_frames: the scan on the CPU, the unrolled chain elsewhere), and
 the variants force one form on every platform: `rows_scan` is the program before the 2026-12-23 20:25 move (the GPU
@@ -27,7 +26,7 @@ reduction a link on the CPU, a scan over chunks of the points elsewhere): `links
 """
 from __future__ import annotations
 
-from dbpf_jax import collision, costs, linalg, sim
+from dbpf_jax import collision, costs, sim
 
 
 def _install(module, name: str, form):
@@ -46,10 +45,6 @@ VARIANTS["rows_scan"] = lambda: (VARIANTS["rows"](), VARIANTS["scan"]())
 # the contact check's link-to-box reductions in one form (benchmarks/compile_probe.py): the CPU's, the GPU's
 VARIANTS["links_fused"] = _install(sim, "_links_to_boxes", sim._links_to_boxes_fused)
 VARIANTS["links_chunks"] = _install(sim, "_links_to_boxes", sim._links_to_boxes_chunks)
-# the controller's three small SPD solves by an unrolled Cholesky, no cuSOLVER call (dbpf_jax.linalg; floats agree
-# to float32 rounding, not bit for bit)
-VARIANTS["spd_unrolled"] = lambda: (_install(linalg, "solve", linalg.solve_unrolled)(),
-                                    _install(linalg, "inv", linalg.inv_unrolled)())
 
 
 def apply(name: str) -> None:

@@ -31,7 +31,8 @@
 #             (bit-equal?), the batching check in the mode, the closed loop's rate with and without it.
 #             DETERMINISTIC=run_to_run|gpu_to_gpu also runs every sweep (dbpf sweep --deterministic), the groups and
 #             the batching stage in the mode (experimental: on an H100, under MJX Warp's graph capture, it ran the
-#             physics 15x slower and broke half the episodes; it now runs without the capture, untried on a GPU)
+#             physics 15x slower and broke half the episodes; without the capture Warp's static record bound overflows
+#             with an error at 1,024 episodes, and with DET_MAX_RECORDS=256 64 episodes repeat, 42x slower, 2026-12-25)
 #   compile   benchmarks/compile_probe.py: the contact check's compile time at 512 and 8,192 episodes by how its points enter
 #   freeze    benchmarks/done_ticks.py --backend mjx: a done episode stays frozen; the controller group-ticks skipped
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
@@ -486,10 +487,10 @@ PY
       #   across processes with the mode, not without? and its env-steps/s with and without (determinism.json).
       #   In the mode MJX Warp runs without CUDA-graph capture (sim.put_mjx_model; DET_GRAPH_CAPTURE=1 keeps it;
       #   the mode "nocapture" drops the capture without the mode); DET_MAX_RECORDS=N raises Warp's per-thread
-      #   record bound (the physics part only; batching and loop run at Warp's static bound). On a fresh H100
-      #   (2026-12-24 22:19) the first off process took 184 s (Warp's kernels 156 s), the first in the mode 426 s
-      #   (386 s): there give the physics two calls, DET_MODES=off,off,nocapture,xla with the warp stage, then
-      #   DET_MODES=MODE,MODE
+      #   record bound (the physics part only; batching and loop run at Warp's static bound, which overflowed with an
+      #   error at 1,024 episodes on 2026-12-25). On a fresh H100 (2026-12-24 22:19) the first off process took
+      #   184 s (Warp's kernels 156 s), the first in the mode 426 s (386 s). On 2026-12-25: DET_MAX_RECORDS=256 at
+      #   1,024 episodes did not end in 575 s; DET_PHYS_BATCH=64 DET_MODES=MODE,MODE took 158 s (kernels cached)
       # batching: arrangement_batching.py --repeat in the mode: does a batch now repeat bit for bit within a process,
       #   and is a mixed batch's episode then bit-equal to its own cell's, as on the CPU? (arrangement_batching.json)
       # loop: closed_loop.py --full at DET_BATCH episodes (default 1024), DET_TICKS ticks (default 50, one timed

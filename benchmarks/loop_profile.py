@@ -14,7 +14,7 @@ how many ops a call runs, and which ops and source lines the time is in (`traces
     python benchmarks/loop_profile.py --out DIR --full --mjx-impl warp    # the same on MuJoCo Warp
     python benchmarks/loop_profile.py --out DIR --full --mjx-impl warp --trace    # and where the time goes, per op
     python benchmarks/loop_profile.py --out DIR --full --batch 8192 --controller-group 512    # the grouped parts
-    python benchmarks/loop_profile.py --out DIR --full --batch 1 --trace --variant spd_unrolled    # a candidate form
+    python benchmarks/loop_profile.py --out DIR --full --batch 1 --trace --variant NAME    # a candidate form (benchmarks/_variants.py)
 
 With --controller-group the controller step and the ray cast run in the loop's live groups (`grouped_vmap`), so each
 part's compile time and memory plan are those of the loop's program at that batch and group.

@@ -1,19 +1,19 @@
-"""The controller's small symmetric positive-definite solves, in the form each caller looks up at trace time.
+"""The controller's small symmetric positive-definite solves, by a Cholesky factorisation unrolled while tracing.
 
 Three solves run in every controller step: the damped pseudo-inverse's (J J^T + damping I)^-1 (6 x 6,
-controller.task_noise_map), the Kalman gain's S^-1 (3 x 3, predict._fuse) and the gate's S_xy^-1 (2 x 2,
-predict's normalised innovation). `solve` and `inv` are jnp.linalg's (LU with pivoting): the committed program.
-On a GPU each is a cuSOLVER getrf call with its triangular solves and pivot permutation outside XLA's fused
-kernels and command buffers: at one episode on an H100 they were 42 of the step's 235 kernel executions (three
-LU factorisations of 7 kernels, six triangular solves of 3, three pivot permutations), with the command buffers
-between them launched apart (benchmarks/README.md, "one episode's controller step 18-33 % busy").
+controller.task_noise_map), the Kalman gain's S^-1 (3 x 3, predict._fuse, S = H P H^T + R) and the gate's
+S_xy^-1 (2 x 2, predict's normalised innovation, + sigma_pos^2 I): each matrix is a positive semi-definite one plus
+a positive diagonal, so positive definite. For n <= 6 the factorisation, forward and back substitution are a few
+dozen scalar multiply-adds and n square roots, elementwise ops XLA fuses with their neighbours: no custom call.
 
-`solve_unrolled` / `inv_unrolled` are the same solves by a Cholesky factorisation unrolled while tracing (n <= 6:
-a few dozen scalar multiply-adds and n square roots), elementwise ops XLA fuses with their neighbours, no custom
-call. They agree with LU to float32 rounding, not bit for bit (another order of operations), so they enter as a
-candidate (benchmarks/_variants.py `spd_unrolled`) to be timed on a GPU first. For a matrix that is not positive
-definite they give NaN (a negative pivot, NaN input) or inf (a zero pivot), as LU gives NaN or inf for a singular
-or NaN one.
+jnp.linalg's LU (the form before 2026-12-25) is on a GPU a cuSOLVER getrf call with its triangular solves and pivot
+permutation outside XLA's fused kernels and command buffers: at one episode on an H100 they were 42 of the step's
+235 kernel executions, with the command buffers between them launched apart. On one H100 (2026-12-25, alternating
+processes, two each) this form cut one episode's MPPI step at K = 500 from p50 1.30 / 1.28 ms to 1.02 / 1.04 ms
+and the traced step from 235 to 185 kernels (benchmarks/README.md, "The controller's solves unrolled"). The
+values agree with LU to float32 rounding, not bit for bit (another order of operations). For a matrix that is not
+positive definite they give NaN (a negative pivot, NaN input) or inf (a zero pivot), as LU gives NaN or inf for a
+singular or NaN one.
 """
 
 from __future__ import annotations
@@ -21,11 +21,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-solve = jnp.linalg.solve  # (A (n, n), B (n,) or (n, m)) -> A^-1 B; the committed form
-inv = jnp.linalg.inv  # A (n, n) -> A^-1; the committed form
 
-
-def cholesky_unrolled(A: jax.Array) -> list[list[jax.Array | None]]:
+def cholesky(A: jax.Array) -> list[list[jax.Array | None]]:
     """Lower Cholesky factor of a symmetric positive-definite A (n, n), as n x n scalars (None above the diagonal),
     L L^T = A, from A's lower triangle."""
     n = A.shape[-1]
@@ -38,15 +35,15 @@ def cholesky_unrolled(A: jax.Array) -> list[list[jax.Array | None]]:
     return L
 
 
-def solve_unrolled(A: jax.Array, B: jax.Array) -> jax.Array:
+def solve(A: jax.Array, B: jax.Array) -> jax.Array:
     """A^-1 B for a symmetric positive-definite A (n, n) and B (n,) or (n, m): Cholesky, then forward and back
     substitution, unrolled. Only A's lower triangle is read (a non-symmetric A is taken as the symmetric matrix of
     its lower triangle), and gradients reach only that triangle; the controller's matrices are symmetric and nothing
     differentiates through them."""
     if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim not in (1, 2) or B.shape[0] != A.shape[0]:
-        raise ValueError(f"solve_unrolled: A must be (n, n) and B (n,) or (n, m); got {A.shape}, {B.shape}")
+        raise ValueError(f"linalg.solve: A must be (n, n) and B (n,) or (n, m); got {A.shape}, {B.shape}")
     n = A.shape[0]
-    L = cholesky_unrolled(A)
+    L = cholesky(A)
     rows = [B[i] for i in range(n)]
     y: list[jax.Array] = []
     for i in range(n):  # L y = B
@@ -57,6 +54,6 @@ def solve_unrolled(A: jax.Array, B: jax.Array) -> jax.Array:
     return jnp.stack(x)
 
 
-def inv_unrolled(A: jax.Array) -> jax.Array:
-    """A^-1 of a symmetric positive-definite A (n, n) (solve_unrolled of the identity)."""
-    return solve_unrolled(A, jnp.eye(A.shape[-1], dtype=A.dtype))
+def inv(A: jax.Array) -> jax.Array:
+    """A^-1 of a symmetric positive-definite A (n, n) (solve of the identity)."""
+    return solve(A, jnp.eye(A.shape[-1], dtype=A.dtype))

@@ -211,13 +211,18 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
     architecture, "gpu_to_gpu" aims to across them. XLA's `XLA_DETERMINISTIC_FLAG` keeps nondeterministic ops
     out of its GPU programs. Both are process-wide.
 
-    Experimental: on an H100 (2026-12-24, warp-lang 1.18, MJX Warp under its default CUDA-graph capture) the mode
-    ran MJX Warp's physics 15x slower and half of 1,024 episodes blew up (none without it), and two runs in the
-    mode did not repeat (benchmarks/README.md, "Warp's deterministic mode on an H100"). Warp sizes each atomic
-    site's record buffer from a static bound (`max_records` per thread raises it; MuJoCo Warp's contact loops are
-    data-dependent) and checks it for overflow only outside a graph capture, so an overflow there drops records
-    without a word. Hence put_mjx_model builds Warp models without graph capture in this mode (`graph_capture`
-    True keeps it, to reproduce that run), where an overflow raises a RuntimeError naming the kernel.
+    Experimental, and slow: on an H100 (2026-12-24, warp-lang 1.18, MJX Warp under its default CUDA-graph
+    capture) the mode ran MJX Warp's physics 15x slower and half of 1,024 episodes blew up (none without it), and
+    two runs in the mode did not repeat (benchmarks/README.md, "Warp's deterministic mode on an H100"). Warp sizes
+    each atomic site's record buffer from a static bound (`max_records` per thread raises it; MuJoCo Warp's contact
+    loops are data-dependent) and checks it for overflow only outside a graph capture, so an overflow there drops
+    records without a word. Hence put_mjx_model builds Warp models without graph capture in this mode
+    (`graph_capture` True keeps it, to reproduce that run), where an overflow raises a RuntimeError naming the
+    kernel. So it did on an H100 on 2026-12-25 at 1,024 episodes with Warp's static bound ("Deterministic scatter
+    buffer overflow in kernel '_M'"); with max_records=256 two processes of 64 episodes, 100 ticks, repeated bit for
+    bit, none unstable, at 1,262 env-steps/s against 53,375 without the mode (42x slower: 14.8x of it the graph
+    capture's absence, 3,612 env-steps/s without the mode or the capture), and at 1,024 episodes two such runs did
+    not end within 575 s. max_records=256 with the capture kept fails at once (Warp sizes a buffer past int32).
 
     Call it before JAX's first computation (XLA reads its flags once, when its first backend starts) and before
     MJX Warp's first step and mjx_model: the Warp modules already created (those of `import mujoco.mjx`) get the
@@ -228,7 +233,7 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
     Args:
         mode: "run_to_run" or "gpu_to_gpu".
         max_records: Warp's `deterministic_max_records`, records a thread may write per atomic site (0: Warp's
-            static bound).
+            static bound, which MJX Warp's physics overflows; 256 held on an H100, above).
         graph_capture: keep MJX Warp's CUDA-graph capture (overflows then go unchecked).
 
     Returns:

@@ -1,11 +1,11 @@
 """benchmarks/_variants.py: variants install the library's forms by name (the forms' floats are checked against
-each other in tests/test_collision.py, and dbpf_jax.linalg's against NumPy's in tests/test_linalg.py)."""
+each other in tests/test_collision.py)."""
 import sys
 from pathlib import Path
 
 import pytest
 
-from dbpf_jax import collision, costs, linalg, sim
+from dbpf_jax import collision, costs, sim
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import _variants  # noqa: E402
@@ -33,11 +33,7 @@ def test_apply_installs_by_name(monkeypatch):
     assert sim._links_to_boxes is not links
     _variants.apply("links_fused")
     assert sim._links_to_boxes is not links
-    monkeypatch.setattr(linalg, "solve", linalg.solve)
-    monkeypatch.setattr(linalg, "inv", linalg.inv)
-    _variants.apply("spd_unrolled")
-    assert (linalg.solve, linalg.inv) == (linalg.solve_unrolled, linalg.inv_unrolled)
     with pytest.raises(ValueError, match="variant: allowed \\['base', 'chain', 'links_chunks', 'links_fused', 'rows', "
-                                         "'rows_scan', 'scan', 'spd_unrolled', 'unrolled'\\] or several joined by "
+                                         "'rows_scan', 'scan', 'unrolled'\\] or several joined by "
                                          "'\\+'; got 'base\\+nope'"):
         _variants.apply("base+nope")
