@@ -32,7 +32,8 @@
 #             DETERMINISTIC=run_to_run|gpu_to_gpu also runs every sweep (dbpf sweep --deterministic), the groups and
 #             the batching stage in the mode (experimental: on an H100, under MJX Warp's graph capture, it ran the
 #             physics 15x slower and broke half the episodes; without the capture Warp's static record bound overflows
-#             with an error at 1,024 episodes, and with DET_MAX_RECORDS=256 64 episodes repeat, 42x slower, 2026-12-25)
+#             with an error at 1,024 episodes, and with DET_MAX_RECORDS=256 64 episodes repeat, 42x slower, 2026-12-25;
+#             the sweeps take DET_MAX_RECORDS, the groups and batching stages do not: they run at Warp's bound and stop)
 #   compile   benchmarks/compile_probe.py: the contact check's compile time at 512 and 8,192 episodes by how its points enter
 #   freeze    benchmarks/done_ticks.py --backend mjx: a done episode stays frozen; the controller group-ticks skipped
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
@@ -260,7 +261,8 @@ sweep() {  # name db-stem [extra sweep args]; SHARDS=N runs N sweep processes on
       ${MEM_FRACTION:+XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION} \
       /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
         --no-progress --mjx-impl "$(mjx_impl)" ${MAX_TRIALS:+--max-trials $MAX_TRIALS} \
-        $([ "$n" -gt 1 ] && echo "--shard $i/$n") ${DETERMINISTIC:+--deterministic $DETERMINISTIC} "$@" \
+        $([ "$n" -gt 1 ] && echo "--shard $i/$n") ${DETERMINISTIC:+--deterministic $DETERMINISTIC} \
+        ${DETERMINISTIC:+${DET_MAX_RECORDS:+--deterministic-max-records $DET_MAX_RECORDS}} "$@" \
         2> >(grep --line-buffered -v -i -E "warp|^\s+(Average|Page size|Swaps|File system|Socket|Signals|Minor|Major|Voluntary|Involuntary|Percent|System time|User time|Command|Exit status)" \
              | sed -u "s|^|$tag|" >&2); } | sed -u "s|^|$tag|" &
   done

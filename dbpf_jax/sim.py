@@ -233,7 +233,7 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
     Args:
         mode: "run_to_run" or "gpu_to_gpu".
         max_records: Warp's `deterministic_max_records`, records a thread may write per atomic site (0: Warp's
-            static bound, which MJX Warp's physics overflows; 256 held on an H100, above).
+            static bound, which MJX Warp's physics overflows; 256 held on an H100 at 64 episodes, above).
         graph_capture: keep MJX Warp's CUDA-graph capture (overflows then go unchecked).
 
     Returns:

@@ -44,7 +44,7 @@ def add_arguments(p):
     p.add_argument("--deterministic-max-records", type=int, default=0, metavar="N",
                    help="with --deterministic: records a Warp thread may write per atomic site (Warp's "
                         "deterministic_max_records; default 0, Warp's static bound, which MJX Warp's physics "
-                        "overflows with an error; 256 held on an H100)")
+                        "overflows with an error; 256 held on an H100 at 64 episodes)")
     p.add_argument("--max-trials", type=int, default=None,
                    help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
                         "call; the rest follow into the same database)")
