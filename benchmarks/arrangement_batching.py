@@ -14,7 +14,7 @@ a batch-mate could reach an episode. On a GPU a batch need not repeat itself (th
 the mixed batch is checked bit for bit as on a CPU.
 
     python benchmarks/arrangement_batching.py --out DIR [--impl warp|jax] [--ticks 100] [--quality fast|full]
-        [--repeat] [--deterministic [run_to_run|gpu_to_gpu]]
+        [--repeat] [--deterministic [run_to_run|gpu_to_gpu]] [--deterministic-max-records N]
 """
 
 import argparse
@@ -28,7 +28,8 @@ import jax
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from dbpf_jax import loop, loop_mjx, sim  # noqa: E402
+from dbpf_jax import loop, loop_mjx  # noqa: E402
+from dbpf_jax.commands.sweep import add_deterministic_arguments, apply_deterministic  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
@@ -69,13 +70,9 @@ def main(argv=None) -> int:
     p.add_argument("--ticks", type=int, default=100, help="ticks to run (rounded up to whole chunks of 25)")
     p.add_argument("--bin", default="small", choices=("small", "middle", "large"))
     p.add_argument("--repeat", action="store_true", help="also run the cluttered batch again (the GPU's bar)")
-    p.add_argument("--deterministic", choices=sim.DETERMINISTIC_MODES, nargs="?", const="run_to_run",
-                   default=None,
-                   help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
-                        "with --repeat on a GPU, whether the batch then repeats bit for bit")
+    add_deterministic_arguments(p, "with --repeat on a GPU, whether the batch then repeats bit for bit")
     args = p.parse_args(argv)
-    if args.deterministic:  # before JAX's first computation
-        sim.make_deterministic(args.deterministic)
+    apply_deterministic(args)  # before JAX's first computation
     if args.ticks < 1:
         raise SystemExit(f"--ticks: allowed an integer >= 1; got {args.ticks}")
     lc = dataclasses.replace(loop.LoopConfig.quality(args.quality), mjx_impl=args.impl, chunk_ticks=25)
@@ -95,7 +92,7 @@ def main(argv=None) -> int:
     own_n = run(ep_n, seeds, [neat, neat], args.ticks)
     out = dict(benchmark="arrangement_batching", device=f"{jax.default_backend()}:{jax.devices()[0].device_kind}",
                impl=args.impl, quality=args.quality, bin=args.bin, seeds=seeds, ticks=int(args.ticks),
-               deterministic=args.deterministic,
+               deterministic=args.deterministic, deterministic_max_records=args.deterministic_max_records,
                build_s=build_s,
                cluttered_mixed_vs_own=lane_diff(mixed, 0, own_c, 0, B),
                neat_mixed_vs_own=lane_diff(mixed, 1, own_n, 1, B),

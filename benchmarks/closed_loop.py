@@ -34,7 +34,8 @@ import numpy as np  # noqa: E402
 
 import _variants  # noqa: E402
 
-from dbpf_jax import loop, loop_mjx, sim  # noqa: E402
+from dbpf_jax import loop, loop_mjx  # noqa: E402
+from dbpf_jax.commands.sweep import add_deterministic_arguments, apply_deterministic  # noqa: E402
 from dbpf_jax.experiments import Cell  # noqa: E402
 
 
@@ -96,14 +97,10 @@ def main(argv=None):
                     help="the controller's form: base (as committed) or candidates of _variants.py joined by '+'")
     ap.add_argument("--controller-group", type=int, default=None, metavar="G",
                     help="the controller step G episodes at a time (LoopConfig.controller_group; default: the batch)")
-    ap.add_argument("--deterministic", choices=sim.DETERMINISTIC_MODES, nargs="?", const="run_to_run",
-                    default=None,
-                    help="MJX Warp's atomics and XLA's programs in a fixed order (sim.make_deterministic): "
-                         "what a bit-reproducible run costs")
+    add_deterministic_arguments(ap, "what a bit-reproducible run costs")
     ap.add_argument("--out", type=Path, help="directory for closed_loop.json")
     a = ap.parse_args(argv)
-    if a.deterministic:  # before JAX's first computation
-        sim.make_deterministic(a.deterministic)
+    apply_deterministic(a)  # before JAX's first computation
     if a.controller_group is not None and a.controller_group < 1:
         raise SystemExit(f"--controller-group: allowed an integer >= 1; got {a.controller_group}")
     try:
@@ -128,6 +125,7 @@ def main(argv=None):
                host=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
                load_avg=os.getloadavg(), full=a.full, mjx_impl=a.mjx_impl, variant=a.variant,
                controller_group=a.controller_group, deterministic=a.deterministic,
+               deterministic_max_records=a.deterministic_max_records,
                cell=dataclasses.asdict(cell),
                camera=[c.intr.width, c.intr.height], mppi_samples=c.controller.mppi.num_samples,
                mppi_horizon=c.controller.mppi.horizon, build_s=t_build, rows=rows)

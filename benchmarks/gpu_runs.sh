@@ -33,7 +33,7 @@
 #             the batching stage in the mode (experimental: on an H100, under MJX Warp's graph capture, it ran the
 #             physics 15x slower and broke half the episodes; without the capture Warp's static record bound overflows
 #             with an error at 1,024 episodes, and with DET_MAX_RECORDS=256 64 episodes repeat, 42x slower, 2026-12-25;
-#             the sweeps take DET_MAX_RECORDS, the groups and batching stages do not: they run at Warp's bound and stop)
+#             DET_MAX_RECORDS=N is the bound of every run in the mode: the sweeps, groups, batching and determinism)
 #   compile   benchmarks/compile_probe.py: the contact check's compile time at 512 and 8,192 episodes by how its points enter
 #   freeze    benchmarks/done_ticks.py --backend mjx: a done episode stays frozen; the controller group-ticks skipped
 #   cost      benchmarks/controller_cost.py: flops and bytes of the compiled controller step (COST_BATCH, 500;
@@ -399,7 +399,7 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
         XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" \
           --batches "$b" ${GROUP_CHUNKS:+--chunks $GROUP_CHUNKS} \
           ${GROUP_CHUNK_TICKS:+--chunk-ticks $GROUP_CHUNK_TICKS} ${GROUP_VARIANT:+--variant $GROUP_VARIANT} \
-          ${DETERMINISTIC:+--deterministic $DETERMINISTIC} \
+          ${DETERMINISTIC:+--deterministic $DETERMINISTIC} ${DETERMINISTIC:+${DET_MAX_RECORDS:+--deterministic-max-records $DET_MAX_RECORDS}} \
           $([ "$g" != none ] && echo "--controller-group $g") --out "/tmp/loop_groups/${b}_$g" >> "$OUT/groups.log" 2>&1
         kill $sampler 2>/dev/null
         echo "{\"batch\": $b, \"controller_group\": \"$g\", \"card_peak_mb\": $(card_peak "/tmp/groups_mem_${b}_$g.txt")}" \
@@ -481,6 +481,7 @@ PY
       grep -E 'Error|Traceback|MJX batch' "$OUT/arrangements/arrangements.log" | tail -12 ;;
     batching)
       python3 benchmarks/arrangement_batching.py --out "$OUT" --repeat ${DETERMINISTIC:+--deterministic $DETERMINISTIC} \
+        ${DETERMINISTIC:+${DET_MAX_RECORDS:+--deterministic-max-records $DET_MAX_RECORDS}} \
         ${BATCHING_ARGS:-} 2>&1 | grep -E '^\{|Error|Traceback' ;;
     determinism)  # sim.make_deterministic on the GPU (mode DETERMINISTIC, default run_to_run), in $OUT/determinism/,
       # DET_PARTS (default "physics batching loop"; each about 3-4 min on a fresh machine, so two calls there):
@@ -489,8 +490,8 @@ PY
       #   across processes with the mode, not without? and its env-steps/s with and without (determinism.json).
       #   In the mode MJX Warp runs without CUDA-graph capture (sim.put_mjx_model; DET_GRAPH_CAPTURE=1 keeps it;
       #   the mode "nocapture" drops the capture without the mode); DET_MAX_RECORDS=N raises Warp's per-thread
-      #   record bound (the physics part only; batching and loop run at Warp's static bound, which overflowed with an
-      #   error at 1,024 episodes on 2026-12-25). On a fresh H100 (2026-12-24 22:19) the first off process took
+      #   record bound (in every part; at Warp's static bound the physics overflowed with an error at 1,024 episodes
+      #   on 2026-12-25). On a fresh H100 (2026-12-24 22:19) the first off process took
       #   184 s (Warp's kernels 156 s), the first in the mode 426 s (386 s). On 2026-12-25: DET_MAX_RECORDS=256 at
       #   1,024 episodes did not end in 575 s; DET_PHYS_BATCH=64 DET_MODES=MODE,MODE took 158 s (kernels cached)
       # batching: arrangement_batching.py --repeat in the mode: does a batch now repeat bit for bit within a process,
@@ -508,11 +509,13 @@ PY
               $([ "${DET_GRAPH_CAPTURE:-0}" = 1 ] && echo --graph-capture) >> "$OUT/determinism/determinism.log" 2>&1 ;;
           batching)
             python3 benchmarks/arrangement_batching.py --out "$OUT/determinism" --repeat --deterministic "$mode" \
+              --deterministic-max-records "${DET_MAX_RECORDS:-0}" \
               ${BATCHING_ARGS:-} >> "$OUT/determinism/determinism.log" 2>&1 ;;
           loop)
             for det in off on; do
               python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches "${DET_BATCH:-1024}" \
-                --chunks 1 --chunk-ticks "${DET_TICKS:-50}" $([ $det = on ] && echo "--deterministic $mode") \
+                --chunks 1 --chunk-ticks "${DET_TICKS:-50}" \
+                $([ $det = on ] && echo "--deterministic $mode --deterministic-max-records ${DET_MAX_RECORDS:-0}") \
                 --out "/tmp/determinism_$det" >> "$OUT/determinism/determinism.log" 2>&1 \
                 && cp "/tmp/determinism_$det/closed_loop.json" "$OUT/determinism/closed_loop_$det.json"
             done ;;

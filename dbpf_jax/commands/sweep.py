@@ -34,17 +34,10 @@ def add_arguments(p):
                    help="MJX: batch each arrangement of a bin apart (a program each), where by default the neat and "
                         "cluttered cells of one model share a batch and a program (loop.program_key); the same "
                         "trials and seeds either way")
-    p.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
-                   default=None,
-                   help="MJX on a GPU: run MJX Warp's atomics and XLA's programs in a fixed order, so a trial repeats "
-                        "bit for bit run to run (sim.make_deterministic; slower, and Warp compiles its kernels again); "
-                        "recorded in the run's note. Experimental: on an H100 with Warp's graph capture it ran the "
-                        "physics 15x slower and broke half the episodes (benchmarks/README.md); MJX Warp then runs "
-                        "without graph capture. A CPU is deterministic already")
-    p.add_argument("--deterministic-max-records", type=int, default=0, metavar="N",
-                   help="with --deterministic: records a Warp thread may write per atomic site (Warp's "
-                        "deterministic_max_records; default 0, Warp's static bound, which MJX Warp's physics "
-                        "overflows with an error; 256 held on an H100 at 64 episodes)")
+    add_deterministic_arguments(
+        p, "recorded in the run's note. Experimental: on an H100 with Warp's graph capture it ran the physics 15x "
+           "slower and broke half the episodes (benchmarks/README.md); MJX Warp then runs without graph capture. "
+           "A CPU is deterministic already")
     p.add_argument("--max-trials", type=int, default=None,
                    help="run at most this many of the pending trials now, whole batches first (sizes a time-limited "
                         "call; the rest follow into the same database)")
@@ -55,6 +48,32 @@ def add_arguments(p):
                    help="add to a database whose trials ran with other controller or environment settings (refused "
                         "by default: the trials of two settings would mix in one table)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_deterministic_arguments(p, purpose: str) -> None:
+    """--deterministic [MODE] and --deterministic-max-records N (sim.make_deterministic), for `dbpf sweep` and the
+    benchmarks that run MJX: `purpose` ends --deterministic's help. The modes are spelled here, not read from sim,
+    so that parsing a command line does not import JAX."""
+    p.add_argument("--deterministic", choices=("run_to_run", "gpu_to_gpu"), nargs="?", const="run_to_run",
+                   default=None,
+                   help="MJX on a GPU: run MJX Warp's atomics and XLA's programs in a fixed order, so a run repeats "
+                        "bit for bit (sim.make_deterministic; slower, and Warp compiles its kernels again); " + purpose)
+    p.add_argument("--deterministic-max-records", type=int, default=0, metavar="N",
+                   help="with --deterministic: records a Warp thread may write per atomic site (Warp's "
+                        "deterministic_max_records; default 0, Warp's static bound, which MJX Warp's physics "
+                        "overflows with an error; 256 held on an H100 at 64 episodes)")
+
+
+def apply_deterministic(args) -> None:
+    """sim.make_deterministic with the arguments of add_deterministic_arguments, where --deterministic is given; call
+    it before JAX's first computation (XLA reads its flags once). A bound without the mode, or below 0, is refused."""
+    if args.deterministic_max_records < 0 or (args.deterministic_max_records and not args.deterministic):
+        raise SystemExit("--deterministic-max-records: allowed an integer >= 0, and only with --deterministic; "
+                         f"got {args.deterministic_max_records}")
+    if args.deterministic:
+        from dbpf_jax.sim import make_deterministic
+
+        make_deterministic(args.deterministic, max_records=args.deterministic_max_records)
 
 
 def _only(cfg, field: str, arg, conv, flag: str | None = None):
@@ -77,13 +96,7 @@ def _only(cfg, field: str, arg, conv, flag: str | None = None):
 def main(args) -> int:
     import dataclasses
 
-    if args.deterministic_max_records < 0 or (args.deterministic_max_records and not args.deterministic):
-        raise SystemExit("--deterministic-max-records: allowed an integer >= 0, and only with --deterministic; "
-                         f"got {args.deterministic_max_records}")
-    if args.deterministic:  # before JAX's first computation (XLA reads its flags once)
-        from dbpf_jax.sim import make_deterministic
-
-        make_deterministic(args.deterministic, max_records=args.deterministic_max_records)
+    apply_deterministic(args)  # before JAX's first computation
     from dbpf_jax.loop import log_to_stderr
 
     log_to_stderr()  # the MJX batches' wall times
