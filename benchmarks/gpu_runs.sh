@@ -250,6 +250,13 @@ mjx_impl() {  # warp where warp-lang imports (the warp stage installs it), unles
   else echo jax; fi
 }
 
+det_args() {  # the mode's arguments of dbpf sweep, closed_loop.py and arrangement_batching.py: --deterministic
+  # DETERMINISTIC and DET_MAX_RECORDS's bound, where DETERMINISTIC is set (nothing where it is not)
+  if [ -n "${DETERMINISTIC:-}" ]; then
+    echo "--deterministic $DETERMINISTIC ${DET_MAX_RECORDS:+--deterministic-max-records $DET_MAX_RECORDS}"
+  fi
+}
+
 sweep() {  # name db-stem [extra sweep args]; SHARDS=N runs N sweep processes on the one database (dbpf sweep
   # --shard i/N: each takes every N-th scene group), so one's compile overlaps the others' episodes on the GPU
   local name=$1 stem=$2; shift 2
@@ -261,8 +268,7 @@ sweep() {  # name db-stem [extra sweep args]; SHARDS=N runs N sweep processes on
       ${MEM_FRACTION:+XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION} \
       /usr/bin/time -v python3 -m dbpf_jax.cli sweep "$name" --db "$OUT/$stem.sqlite" --backend mjx --quality full \
         --no-progress --mjx-impl "$(mjx_impl)" ${MAX_TRIALS:+--max-trials $MAX_TRIALS} \
-        $([ "$n" -gt 1 ] && echo "--shard $i/$n") ${DETERMINISTIC:+--deterministic $DETERMINISTIC} \
-        ${DETERMINISTIC:+${DET_MAX_RECORDS:+--deterministic-max-records $DET_MAX_RECORDS}} "$@" \
+        $([ "$n" -gt 1 ] && echo "--shard $i/$n") $(det_args) "$@" \
         2> >(grep --line-buffered -v -i -E "warp|^\s+(Average|Page size|Swaps|File system|Socket|Signals|Minor|Major|Voluntary|Involuntary|Percent|System time|User time|Command|Exit status)" \
              | sed -u "s|^|$tag|" >&2); } | sed -u "s|^|$tag|" &
   done
@@ -399,7 +405,7 @@ print(min(r, key=lambda x: x["median_ms"])["variant"] if r else "")')
         XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" \
           --batches "$b" ${GROUP_CHUNKS:+--chunks $GROUP_CHUNKS} \
           ${GROUP_CHUNK_TICKS:+--chunk-ticks $GROUP_CHUNK_TICKS} ${GROUP_VARIANT:+--variant $GROUP_VARIANT} \
-          ${DETERMINISTIC:+--deterministic $DETERMINISTIC} ${DETERMINISTIC:+${DET_MAX_RECORDS:+--deterministic-max-records $DET_MAX_RECORDS}} \
+          $(det_args) \
           $([ "$g" != none ] && echo "--controller-group $g") --out "/tmp/loop_groups/${b}_$g" >> "$OUT/groups.log" 2>&1
         kill $sampler 2>/dev/null
         echo "{\"batch\": $b, \"controller_group\": \"$g\", \"card_peak_mb\": $(card_peak "/tmp/groups_mem_${b}_$g.txt")}" \
@@ -480,8 +486,7 @@ PY
         | tee "$OUT/arrangements/arrangements.json"
       grep -E 'Error|Traceback|MJX batch' "$OUT/arrangements/arrangements.log" | tail -12 ;;
     batching)
-      python3 benchmarks/arrangement_batching.py --out "$OUT" --repeat ${DETERMINISTIC:+--deterministic $DETERMINISTIC} \
-        ${DETERMINISTIC:+${DET_MAX_RECORDS:+--deterministic-max-records $DET_MAX_RECORDS}} \
+      python3 benchmarks/arrangement_batching.py --out "$OUT" --repeat $(det_args) \
         ${BATCHING_ARGS:-} 2>&1 | grep -E '^\{|Error|Traceback' ;;
     determinism)  # sim.make_deterministic on the GPU (mode DETERMINISTIC, default run_to_run), in $OUT/determinism/,
       # DET_PARTS (default "physics batching loop"; each about 3-4 min on a fresh machine, so two calls there):
