@@ -130,6 +130,11 @@
 # warp groups batching cache` 447 s (the initial carry 159 s with Warp's kernel compile, the batching check 142 s);
 # `arrangements` 355 s (nine processes, compile 72-74 s each), then again with AB_LIMIT=400 285 s (compile 6 s: the
 # programs from JAX's cache): five calls in 1,211 s of device time.
+# On 2026-12-25 02:44 a fresh H200 (a new checkout: no .warpcache): the install 3.0 s (89 s held with the start),
+# the part's copy 0.2 s; `GRID_SHARDS="1 3 3" GRID_LIMIT=520 warp grid cache` 496.8 s (the 3,800 trials in 465.3 s:
+# each process's setup 153-161 s, Warp's kernel compile in all seven at once beside XLA's 78-81 s); then in
+# Warp's deterministic mode the batching part, whose Warp kernels took 579 s to compile (one call cut at 590 s,
+# the next 378 s): give the mode's first use on a fresh machine a call of its own.
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by
 # side; a third (two table2 shards beside an A/B, H100, 2026-12-17) ran out of GPU memory: run at most two.
@@ -498,9 +503,12 @@ PY
       #   record bound (in every part; at Warp's static bound the physics overflowed with an error at 1,024 episodes
       #   on 2026-12-25). On a fresh H100 (2026-12-24 22:19) the first off process took
       #   184 s (Warp's kernels 156 s), the first in the mode 426 s (386 s). On 2026-12-25: DET_MAX_RECORDS=256 at
-      #   1,024 episodes did not end in 575 s; DET_PHYS_BATCH=64 DET_MODES=MODE,MODE took 158 s (kernels cached)
+      #   1,024 episodes did not end in 575 s; DET_PHYS_BATCH=64 DET_MODES=MODE,MODE took 158 s (kernels cached);
+      #   DET_MODES=xla,xla at 1,024 60 s for both processes on a warm H200
       # batching: arrangement_batching.py --repeat in the mode: does a batch now repeat bit for bit within a process,
-      #   and is a mixed batch's episode then bit-equal to its own cell's, as on the CPU? (arrangement_batching.json)
+      #   and is a mixed batch's episode then bit-equal to its own cell's, as on the CPU? (arrangement_batching.json;
+      #   yes, both, on an H200 with DET_MAX_RECORDS=256, 2026-12-25: 354 s with 110 s of the mode's Warp compile
+      #   left after a cut call had done 469 s of it)
       # loop: closed_loop.py --full at DET_BATCH episodes (default 1024), DET_TICKS ticks (default 50, one timed
       #   chunk), without and with the mode, a process each (closed_loop_{off,on}.json): what the mode costs.
       # Warp compiles its kernels again for the mode (a .warpcache made without it does not hold them)

@@ -223,12 +223,16 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
     bit, none unstable, at 1,262 env-steps/s against 53,375 without the mode (42x slower: 14.8x of it the graph
     capture's absence, 3,612 env-steps/s without the mode or the capture), and at 1,024 episodes two such runs did
     not end within 575 s. max_records=256 with the capture kept fails at once (Warp sizes a buffer past int32).
+    On an H200 (2026-12-25) in the mode with max_records=256 a closed-loop batch repeated itself bit for bit and a
+    bin's mixed neat-and-cluttered batch left each episode bit-equal to its own cell's batch (benchmarks/
+    arrangement_batching.py); XLA's flag alone did not make the physics repeat (the differences are Warp's).
 
     Call it before JAX's first computation (XLA reads its flags once, when its first backend starts) and before
     MJX Warp's first step and mjx_model: the Warp modules already created (those of `import mujoco.mjx`) get the
     options here, those created later from `warp.config`. Their kernels compile again for it (not from a kernel
-    cache made without it: 386 s on a fresh H100). Warp applies the mode on CUDA devices only, so on a CPU it
-    changes nothing (a CPU check shows the plumbing, not the mode).
+    cache made without it: 386 s for the physics on a fresh H100, 579 s for the closed loop on a fresh H200).
+    Warp applies the mode on CUDA devices only, so on a CPU it changes nothing (a CPU check shows the plumbing,
+    not the mode).
 
     Args:
         mode: "run_to_run" or "gpu_to_gpu".
