@@ -349,6 +349,18 @@ def test_code_version_names_the_commit_and_a_dirty_tree(tmp_path, monkeypatch):
     assert code_version(tmp_path) == f"src {source_digest(tmp_path)}, git {head}+dirty, given abc1234"
 
 
+def test_deterministic_note_names_what_the_mode_changed_on_each_backend():
+    """The run note says "no graph capture" only where MJX Warp ran; elsewhere only XLA's flag was set; the record
+    bound appears where given; no mode, no note."""
+    from dbpf_jax.commands.sweep import deterministic_note
+
+    assert deterministic_note(None, 0, "mjx-warp") is None
+    assert deterministic_note("run_to_run", 0, "mjx-warp") == "run_to_run (no graph capture)"
+    assert deterministic_note("gpu_to_gpu", 256, "mjx-warp") == "gpu_to_gpu (max records 256, no graph capture)"
+    for backend in ("mjx", "cpu"):
+        assert deterministic_note("run_to_run", 0, backend) == "run_to_run (no Warp physics: XLA's flag only)"
+
+
 def test_sweep_cli_deterministic_mode_reaches_the_run_note(tmp_path):
     """`dbpf sweep --deterministic` sets sim.make_deterministic's mode before JAX starts (else it would raise) and
     the run's note records it, with --deterministic-max-records's bound (refused without the mode); a shard with no

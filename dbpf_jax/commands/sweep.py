@@ -76,6 +76,17 @@ def apply_deterministic(args) -> None:
         make_deterministic(args.deterministic, max_records=args.deterministic_max_records)
 
 
+def deterministic_note(mode: str | None, max_records: int, backend: str) -> str | None:
+    """What the run's note records of --deterministic (None without it): the mode, Warp's record bound where one was
+    given, and on MJX Warp that it ran without graph capture (put_mjx_model drops it in the mode since 2026-12-24
+    22:19; before, a note said "deterministic MODE" alone); other back ends have no Warp physics, only XLA's flag."""
+    if not mode:
+        return None
+    bound = f"max records {max_records}, " if max_records else ""
+    how = "no graph capture" if backend == "mjx-warp" else "no Warp physics: XLA's flag only"
+    return f"{mode} ({bound}{how})"
+
+
 def _only(cfg, field: str, arg, conv, flag: str | None = None):
     """The config with only its cells whose `field` is in the comma-separated `arg` (None: all of them)."""
     import dataclasses
@@ -139,12 +150,8 @@ def main(args) -> int:
                                                        share_arrangements=not args.arrangements_apart)
     if backend == "mjx" and args.mjx_impl == "warp":
         backend = "mjx-warp"
-    # how the episodes ran, for the run's note (not a setting); MJX Warp runs without graph capture in the mode
-    # since 2026-12-24 22:19 (before, a note said "deterministic MODE" alone)
-    runner.deterministic = args.deterministic and (
-        f"{args.deterministic} ("
-        + (f"max records {args.deterministic_max_records}, " if args.deterministic_max_records else "")
-        + "no graph capture)")
+    # how the episodes ran, for the run's note (not a setting)
+    runner.deterministic = deterministic_note(args.deterministic, args.deterministic_max_records, backend)
     from dbpf_jax.sweep import SettingsChanged, run_sweep
 
     try:
