@@ -133,7 +133,7 @@
 # On 2026-12-25 02:44 a fresh H200 (a new checkout: no .warpcache): the install 3.0 s (89 s held with the start),
 # the part's copy 0.2 s; `GRID_SHARDS="1 3 3" GRID_LIMIT=520 warp grid cache` 496.8 s (the 3,800 trials in 465.3 s:
 # each process's setup 153-161 s, Warp's kernel compile in all seven at once beside XLA's 78-81 s); then in
-# Warp's deterministic mode the batching part, whose Warp kernels took 579 s to compile (one call cut at 590 s,
+# Warp's deterministic mode the batching part, whose Warp kernels took >= 579 s to compile (one call cut at 590 s,
 # the next 378 s): give the mode's first use on a fresh machine a call of its own.
 # The device tool returns at most 8 files a call, and no deeper than $OUT/a/b/file: copy what matters (the A/Bs'
 # per-trial JSON) to $OUT's top level and keep a call's files to 8. Two processes on one card run well side by

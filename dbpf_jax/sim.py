@@ -230,7 +230,7 @@ def make_deterministic(mode: str = "run_to_run", max_records: int = 0, graph_cap
     Call it before JAX's first computation (XLA reads its flags once, when its first backend starts) and before
     MJX Warp's first step and mjx_model: the Warp modules already created (those of `import mujoco.mjx`) get the
     options here, those created later from `warp.config`. Their kernels compile again for it (not from a kernel
-    cache made without it: 386 s for the physics on a fresh H100, 579 s for the closed loop on a fresh H200).
+    cache made without it: 386 s for the physics on a fresh H100, >= 579 s for the closed loop on a fresh H200).
     Warp applies the mode on CUDA devices only, so on a CPU it changes nothing (a CPU check shows the plumbing,
     not the mode).
 
