@@ -521,14 +521,13 @@ PY
               --batch "${DET_PHYS_BATCH:-1024}" --ticks 100 --max-records "${DET_MAX_RECORDS:-0}" \
               $([ "${DET_GRAPH_CAPTURE:-0}" = 1 ] && echo --graph-capture) >> "$OUT/determinism/determinism.log" 2>&1 ;;
           batching)
-            python3 benchmarks/arrangement_batching.py --out "$OUT/determinism" --repeat --deterministic "$mode" \
-              --deterministic-max-records "${DET_MAX_RECORDS:-0}" \
-              ${BATCHING_ARGS:-} >> "$OUT/determinism/determinism.log" 2>&1 ;;
+            python3 benchmarks/arrangement_batching.py --out "$OUT/determinism" --repeat \
+              $(DETERMINISTIC=$mode det_args) ${BATCHING_ARGS:-} >> "$OUT/determinism/determinism.log" 2>&1 ;;
           loop)
             for det in off on; do
               python3 benchmarks/closed_loop.py --full --mjx-impl "$(mjx_impl)" --batches "${DET_BATCH:-1024}" \
                 --chunks 1 --chunk-ticks "${DET_TICKS:-50}" \
-                $([ $det = on ] && echo "--deterministic $mode --deterministic-max-records ${DET_MAX_RECORDS:-0}") \
+                $([ $det = on ] && DETERMINISTIC=$mode det_args) \
                 --out "/tmp/determinism_$det" >> "$OUT/determinism/determinism.log" 2>&1 \
                 && cp "/tmp/determinism_$det/closed_loop.json" "$OUT/determinism/closed_loop_$det.json"
             done ;;
