@@ -313,7 +313,8 @@ for stage in "$@"; do
       # the earlier rows' (mppi.json); MPPI_SAMPLES="500 1000": latency at those K only, no batch runs (how the
       # 2026-12-20 H200 rows were made); MPPI_CONFIGS="dbpf": that config alone; MPPI_VARIANTS="base rows_scan
       # base rows_scan": each of benchmarks/_variants.py's forms in its own process, in that order (a name may
-      # repeat), all runs in $OUT/mppi_variants.json (rewritten after each run, so a call cut by its limit keeps them)
+      # repeat), all runs in $OUT/mppi_variants.json (rewritten after each run, so a call cut by its limit keeps them);
+      # MPPI_ARGS: more of mppi.py's arguments, e.g. "--io pytree,packed --gc on,freeze --rounds 3 --floor"
       vdir=/tmp/mppi_variants i=0  # with MPPI_VARIANTS each run in its own folder there, else straight to $OUT
       rm -rf "$vdir"
       for config in ${MPPI_CONFIGS:-dbpf storm}; do
@@ -321,7 +322,7 @@ for stage in "$@"; do
           i=$((i + 1)) dir=$OUT
           [ -n "${MPPI_VARIANTS:-}" ] && dir=$vdir/$(printf %02d $i)
           python3 benchmarks/mppi.py --full --config $config ${MPPI_SAMPLES:+--samples $MPPI_SAMPLES} --variant "$v" \
-            --out "$dir" 2>&1 | tail -12 | sed -u "s|^|[$i $config $v] |"
+            ${MPPI_ARGS:-} --out "$dir" 2>&1 | tail -24 | sed -u "s|^|[$i $config $v] |"
           if [ -n "${MPPI_VARIANTS:-}" ]; then collect_json "$OUT/mppi_variants.json" "$vdir"/*/mppi*.json; fi
         done
       done ;;

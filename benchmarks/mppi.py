@@ -16,12 +16,20 @@ the configuration of the rows before 2026-12-18; --task-noise LIN adds Controlle
 (the sampling noise mapped by the tool Jacobian's pseudo-inverse; its extra work is one 6 x 7 Jacobian and a
 6 x 6 inverse a tick). --variant NAME times one of benchmarks/_variants.py's forms of the controller in place of the
 committed one (its file then mppi_dbpf_NAME.json), so a single episode's latency, the real-robot loop's, is
-compared between program forms that were chosen on a batched step.
+compared between program forms that were chosen on a batched step. --gc on,freeze,off --rounds N runs the latency
+rows N times over those settings of Python's garbage collector in turn, in one process after one compile (freeze:
+gc.freeze() after a full collection, as a real-time loop does once it is warm; off: disabled as well); each row keeps
+its ticks' latencies (lat_ms), its tail (p90, p99, max, ticks over 1 ms) and the collections that ran in it.
+--io pytree,packed times the step also inside a jit that takes and returns one vector for the state and one for
+the observation or command (2 arrays in, 2 out, against 23 and 15), and every row an end-to-end tick (e2e: from the
+observation's NumPy arrays to the command's). --floor adds what a call with no work costs, timed the same way (call_floor: the step's signature, zeros out; one
+array in and out): the step's latency less the first is its kernels' and their gaps' share.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import sys
@@ -70,32 +78,159 @@ def target_pose(panda, q0, t):
     return T
 
 
-def latency(panda, K, ticks, H=30):
+GC_MODES = ("on", "freeze", "off")
+
+
+def _gc_set(mode):
+    """Python's collector for a timed run: on (as Python starts), freeze (gc.freeze() after a full collection: the
+    objects alive then, JAX's traces and caches among them, are never scanned again, so a collection scans only
+    what the loop made), off (gc.disable() as well). Returns the function that puts it back."""
+    if mode == "on":
+        return lambda: None
+    gc.collect()
+    gc.freeze()
+    if mode == "off":
+        gc.disable()
+
+    def restore():
+        gc.enable()
+        gc.unfreeze()
+    return restore
+
+
+def _pack32(tree) -> jax.Array:
+    """A pytree of 32-bit and bool arrays as one uint32 vector (bit for bit; bools as 0/1)."""
+    as32 = lambda a: a.astype(jnp.uint32) if a.dtype == jnp.bool_ else jax.lax.bitcast_convert_type(a, jnp.uint32)  # noqa
+    return jnp.concatenate([as32(a).ravel() for a in jax.tree.leaves(tree)])
+
+
+def _unpack32(vec, like, xp=jnp):
+    """_pack32's inverse, to the shapes and dtypes of `like` (a pytree of arrays or ShapeDtypeStructs); xp=np on the
+    host (vec a NumPy uint32 array)."""
+    leaves, treedef = jax.tree.flatten(like)
+    out, i = [], 0
+    for a in leaves:
+        n = int(np.prod(a.shape))
+        v = vec[i:i + n].reshape(a.shape)
+        i += n
+        if a.dtype == np.bool_:
+            out.append(v != 0)
+        else:
+            out.append(v.view(a.dtype) if xp is np else jax.lax.bitcast_convert_type(v, a.dtype))
+    return jax.tree.unflatten(treedef, out)
+
+
+IO_MODES = ("pytree", "packed")
+
+
+def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree",)):
+    """One episode's step timed tick by tick, `rounds` times over io_modes x gc_modes in turn (one compile each, one
+    process: the forms alternate on the same machine state). A row a round, form and mode.
+
+    io "pytree": the step as the library returns it, jitted: CtrlState and Observation in (23 arrays, the
+    observation's put on the device before the clock starts, as make_observation does), CtrlState and Command out
+    (15). io "packed": the same step inside a jit that takes the state as one uint32 vector (donated) and the
+    observation as one float32 vector, and returns the state and the command as one uint32 vector each (2 in, 2 out).
+    p50/p99: the call until its command is ready. e2e: a real-robot loop's tick, from the observation's NumPy arrays
+    (the target poses made before the loop) to the command's q and qd as NumPy arrays.
+    """
     init, step = make(panda, K, H)
-    step = jax.jit(step)
-    q = np.asarray(robot.Q_HOME, np.float32) + np.array([-0.4, 0, 0, 0, 0, 0, 0], np.float32)
-    qd = np.zeros(7, np.float32)
+    q_start = np.asarray(robot.Q_HOME, np.float32) + np.array([-0.4, 0, 0, 0, 0, 0, 0], np.float32)
+    w = weights()
+    targets = [target_pose(panda, q_start, 0.02 * k) for k in range(ticks)]
+    obs = lambda k, q, qd: C.make_observation(q, qd, targets[k], v_bin=(0.0, 0.1, 0.0),  # noqa
+                                              bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w)
+    s0 = init(q_start, jax.random.PRNGKey(0))
+    o0 = obs(0, q_start, np.zeros(7, np.float32))
+    s_like, (_, c_like) = s0, jax.eval_shape(step, s0, o0)
+    w_host = [np.asarray(a, np.float32).ravel() for a in jax.tree.leaves(w)]
+
+    def obs_vec(k, q, qd):  # Observation's leaves in tree order: q, qd, T_target, v_bin, bin_pose, weights, alpha_v
+        return np.concatenate([q, qd, targets[k].astype(np.float32).ravel(), np.float32([0.0, 0.1, 0.0]),
+                               np.float32([0.5, 0.05 + 0.002 * k, 0.0]), *w_host, np.float32([0.0])])
+
+    assert np.array_equal(obs_vec(0, q_start, np.zeros(7, np.float32)),
+                          np.concatenate([np.asarray(a, np.float32).ravel() for a in jax.tree.leaves(o0)]))
+
+    def packed(sv, ov):
+        s, cmd = step(_unpack32(sv, s_like), _unpack32(ov.view(jnp.uint32), o0))
+        return _pack32(s), _pack32(cmd)
+
+    forms = {"pytree": jax.jit(step), "packed": jax.jit(packed, donate_argnums=0)}
+    compile_s = {}
+    for io in io_modes:
+        t0 = time.perf_counter()
+        if io == "pytree":
+            jax.block_until_ready(forms[io](s0, o0))
+        else:
+            jax.block_until_ready(forms[io](_pack32(s0), jnp.asarray(obs_vec(0, q_start, np.zeros(7, np.float32)))))
+        compile_s[io] = time.perf_counter() - t0
+    rows = []
+    for rnd in range(rounds):
+        for io in io_modes:
+            f = forms[io]
+            for mode in gc_modes:
+                q, qd = q_start.copy(), np.zeros(7, np.float32)
+                s = s0 if io == "pytree" else _pack32(s0)
+                lat, cpu, e2e = [], [], []
+                restore = _gc_set(mode)
+                n_gc = [st["collections"] for st in gc.get_stats()]
+                for k in range(ticks):
+                    te = time.perf_counter()
+                    o = obs(k, q, qd) if io == "pytree" else jax.device_put(obs_vec(k, q, qd))
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    s, cmd = f(s, o)
+                    jax.block_until_ready(cmd)
+                    lat.append(time.perf_counter() - t0)
+                    cpu.append(time.process_time() - c0)
+                    if io == "pytree":
+                        q, qd = np.asarray(cmd.q), np.asarray(cmd.qd)
+                    else:
+                        c = _unpack32(np.asarray(cmd), c_like, xp=np)
+                        q, qd = c.q, c.qd
+                    e2e.append(time.perf_counter() - te)
+                n_gc = [st["collections"] - n for st, n in zip(gc.get_stats(), n_gc)]
+                restore()
+                lat, cpu, e2e = np.array(lat) * 1e3, np.array(cpu) * 1e3, np.array(e2e) * 1e3
+                pc = lambda x, p: float(np.percentile(x, p))  # noqa: E731
+                rows.append({"K": K, "H": H, "io": io, "gc": mode, "round": rnd, "compile_s": compile_s[io],
+                             "cpu_p50_ms": pc(cpu, 50), "cpu_p99_ms": pc(cpu, 99), "p50_ms": pc(lat, 50),
+                             "p90_ms": pc(lat, 90), "p99_ms": pc(lat, 99), "max_ms": float(lat.max()),
+                             "mean_ms": float(lat.mean()), "ticks_over_1ms": int(np.sum(lat > 1.0)),
+                             "e2e_p50_ms": pc(e2e, 50), "e2e_p99_ms": pc(e2e, 99), "gc_collections": n_gc,
+                             "ticks": ticks, "q_final": [float(x) for x in q],
+                             "lat_ms": [round(float(x), 4) for x in lat]})
+    return rows
+
+
+def call_floor(panda, K, ticks, H=30):
+    """What a call costs with no work in it, timed as `latency` times the step: a jitted function with the step's
+    inputs and outputs (23 and 15 arrays) that only fills its outputs with zeros, and one with a single (64,) array
+    in and out. The step's latency less the first is what its kernels and their gaps cost."""
+    init, step = make(panda, K, H)
+    q = np.asarray(robot.Q_HOME, np.float32)
     w = weights()
     s = init(q, jax.random.PRNGKey(0))
-    q_start = q.copy()
-    obs = lambda k: C.make_observation(q, qd, target_pose(panda, q_start, 0.02 * k), v_bin=(0.0, 0.1, 0.0),  # noqa
+    obs = lambda k: C.make_observation(q, np.zeros(7), target_pose(panda, q, 0.0), v_bin=(0.0, 0.1, 0.0),  # noqa
                                        bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w)
-    t0 = time.perf_counter()
-    jax.block_until_ready(step(s, obs(0)))
-    compile_s = time.perf_counter() - t0
-    lat, cpu = [], []
-    for k in range(ticks):
-        o = obs(k)
-        t0, c0 = time.perf_counter(), time.process_time()
-        s, cmd = step(s, o)
-        jax.block_until_ready(cmd)
-        lat.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-        q, qd = np.asarray(cmd.q), np.asarray(cmd.qd)
-    lat, cpu = np.array(lat) * 1e3, np.array(cpu) * 1e3
-    return {"K": K, "H": H, "compile_s": compile_s, "cpu_p50_ms": float(np.percentile(cpu, 50)),
-            "cpu_p99_ms": float(np.percentile(cpu, 99)), "p50_ms": float(np.percentile(lat, 50)),
-            "p99_ms": float(np.percentile(lat, 99)), "mean_ms": float(lat.mean()), "ticks": ticks}
+    shapes = jax.eval_shape(step, s, obs(0))
+    same = jax.jit(lambda s, o: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))
+    one = jax.jit(lambda x: x + 1.0)
+    rows = []
+    for name, f, arg in (("same_signature", lambda s, o: same(s, o), lambda k: (s, obs(k))),
+                         ("one_array", lambda s, x: (s, one(x)), lambda k: (s, np.full(64, k, np.float32)))):
+        jax.block_until_ready(f(*arg(0)))
+        lat = []
+        for k in range(ticks):
+            a = arg(k)
+            t0 = time.perf_counter()
+            out = f(*a)
+            jax.block_until_ready(out)
+            lat.append(time.perf_counter() - t0)
+        lat = np.array(lat) * 1e3
+        rows.append({"call": name, "ticks": ticks, "p50_ms": float(np.percentile(lat, 50)),
+                     "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max())})
+    return rows
 
 
 def throughput(panda, K, batch, reps, H=30):
@@ -134,7 +269,25 @@ def main():
                     help="with --config storm: ControllerConfig.task_noise (default None, isotropic joint noise)")
     ap.add_argument("--variant", default="base",
                     help="the controller's form: base (as committed) or candidates of _variants.py joined by '+'")
+    ap.add_argument("--gc", default="on", metavar="MODES",
+                    help="Python's collector in the latency runs, comma-separated modes run in turn: on (Python's "
+                         "default), freeze (gc.freeze() after the compile), off (frozen and disabled)")
+    ap.add_argument("--io", default="pytree", metavar="FORMS",
+                    help="how the latency runs call the step, comma-separated, in turn: pytree (CtrlState and "
+                         "Observation in, CtrlState and Command out) or packed (one vector each way for each)")
+    ap.add_argument("--rounds", type=int, default=1, help="latency runs of each --gc mode, alternating")
+    ap.add_argument("--floor", action="store_true",
+                    help="also time a call with no work: the step's signature with zeros out, and one array in and out")
     args = ap.parse_args()
+    gc_modes, io_modes = tuple(args.gc.split(",")), tuple(args.io.split(","))
+    bad = [m for m in io_modes if m not in IO_MODES]
+    if bad:
+        ap.error(f"--io: allowed {', '.join(IO_MODES)} (comma-separated), got {', '.join(bad)}")
+    bad = [m for m in gc_modes if m not in GC_MODES]
+    if bad:
+        ap.error(f"--gc: allowed {', '.join(GC_MODES)} (comma-separated), got {', '.join(bad)}")
+    if args.rounds < 1:
+        ap.error(f"--rounds: at least 1, got {args.rounds}")
     try:
         _variants.apply(args.variant)
     except ValueError as e:
@@ -153,10 +306,18 @@ def main():
            "throughput": []}
     lat_ks = tuple(args.samples) if args.samples else ((500, 256, 128, 64) if not args.full else (500, 1000))
     for K in lat_ks:
-        r = latency(panda, K, ticks=100 if not args.full else 500)
-        res["latency"].append(r)
-        print(f"latency  K={K:4d} H=30: p50 {r['p50_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  "
-              f"CPU time p50 {r['cpu_p50_ms']:7.2f} ms (compile {r['compile_s']:.1f} s)", flush=True)
+        for r in latency(panda, K, ticks=100 if not args.full else 500, gc_modes=gc_modes, rounds=args.rounds,
+                         io_modes=io_modes):
+            res["latency"].append(r)
+            print(f"latency  K={K:4d} H=30 {r['io']:6s} gc {r['gc']:6s} round {r['round']}: p50 {r['p50_ms']:7.2f} ms"
+                  f"  p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.2f} ms  e2e p50 {r['e2e_p50_ms']:6.2f} p99 "
+                  f"{r['e2e_p99_ms']:6.2f} ms  CPU p50 {r['cpu_p50_ms']:6.2f} ms  collections {r['gc_collections']}"
+                  f" (compile {r['compile_s']:.1f} s)", flush=True)
+    if args.floor:
+        res["call_floor"] = call_floor(panda, lat_ks[0], ticks=100 if not args.full else 500)
+        for r in res["call_floor"]:
+            print(f"floor    {r['call']:14s}: p50 {r['p50_ms']:7.3f} ms  p99 {r['p99_ms']:7.3f} ms  "
+                  f"max {r['max_ms']:7.3f} ms", flush=True)
     tp_full = [(500, 1), (500, 64), (500, 256), (500, 1024), (256, 1024)]
     tp = [] if args.samples else [(128, 4), (128, 16)] if not args.full else tp_full
     for K, B in tp:
