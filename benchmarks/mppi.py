@@ -98,28 +98,6 @@ def _gc_set(mode):
     return restore
 
 
-def _pack32(tree) -> jax.Array:
-    """A pytree of 32-bit and bool arrays as one uint32 vector (bit for bit; bools as 0/1)."""
-    as32 = lambda a: a.astype(jnp.uint32) if a.dtype == jnp.bool_ else jax.lax.bitcast_convert_type(a, jnp.uint32)  # noqa
-    return jnp.concatenate([as32(a).ravel() for a in jax.tree.leaves(tree)])
-
-
-def _unpack32(vec, like, xp=jnp):
-    """_pack32's inverse, to the shapes and dtypes of `like` (a pytree of arrays or ShapeDtypeStructs); xp=np on the
-    host (vec a NumPy uint32 array)."""
-    leaves, treedef = jax.tree.flatten(like)
-    out, i = [], 0
-    for a in leaves:
-        n = int(np.prod(a.shape))
-        v = vec[i:i + n].reshape(a.shape)
-        i += n
-        if a.dtype == np.bool_:
-            out.append(v != 0)
-        else:
-            out.append(v.view(a.dtype) if xp is np else jax.lax.bitcast_convert_type(v, a.dtype))
-    return jax.tree.unflatten(treedef, out)
-
-
 IO_MODES = ("pytree", "packed")
 
 
@@ -129,10 +107,12 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
 
     io "pytree": the step as the library returns it, jitted: CtrlState and Observation in (23 arrays, the
     observation's put on the device before the clock starts, as make_observation does), CtrlState and Command out
-    (15). io "packed": the same step inside a jit that takes the state as one uint32 vector (donated) and the
-    observation as one float32 vector, and returns the state and the command as one uint32 vector each (2 in, 2 out).
-    p50/p99: the call until its command is ready. e2e: a real-robot loop's tick, from the observation's NumPy arrays
-    (the target poses made before the loop) to the command's q and qd as NumPy arrays.
+    (15). io "packed": controller.PackedStep, the same step inside a jit that takes the state as one uint32 vector
+    and the observation as one float32 vector, and returns the state and the command as one uint32 vector each
+    (2 in, 2 out; the observation's vector put on the device before the clock starts). p50/p99: the call until its
+    command is ready. e2e: a real-robot loop's tick, from the observation's NumPy arrays (the target poses made
+    before the loop) to the command's q and qd as NumPy arrays; obs and cmd: its two ends, the observation made and
+    put on the device, the command read back.
     """
     init, step = make(panda, K, H)
     q_start = np.asarray(robot.Q_HOME, np.float32) + np.array([-0.4, 0, 0, 0, 0, 0, 0], np.float32)
@@ -142,28 +122,20 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
                                               bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w)
     s0 = init(q_start, jax.random.PRNGKey(0))
     o0 = obs(0, q_start, np.zeros(7, np.float32))
-    s_like, (_, c_like) = s0, jax.eval_shape(step, s0, o0)
-    w_host = [np.asarray(a, np.float32).ravel() for a in jax.tree.leaves(w)]
+    ps = C.PackedStep(step, s0, o0)
 
-    def obs_vec(k, q, qd):  # Observation's leaves in tree order: q, qd, T_target, v_bin, bin_pose, weights, alpha_v
-        return np.concatenate([q, qd, targets[k].astype(np.float32).ravel(), np.float32([0.0, 0.1, 0.0]),
-                               np.float32([0.5, 0.05 + 0.002 * k, 0.0]), *w_host, np.float32([0.0])])
+    def obs_vec(k, q, qd):
+        return ps.observation(q, qd, targets[k], v_bin=(0.0, 0.1, 0.0), bin_pose=(0.5, 0.05 + 0.002 * k, 0.0),
+                              weights=w)
 
-    assert np.array_equal(obs_vec(0, q_start, np.zeros(7, np.float32)),
-                          np.concatenate([np.asarray(a, np.float32).ravel() for a in jax.tree.leaves(o0)]))
-
-    def packed(sv, ov):
-        s, cmd = step(_unpack32(sv, s_like), _unpack32(ov.view(jnp.uint32), o0))
-        return _pack32(s), _pack32(cmd)
-
-    forms = {"pytree": jax.jit(step), "packed": jax.jit(packed, donate_argnums=0)}
+    forms = {"pytree": jax.jit(step), "packed": ps}
     compile_s = {}
     for io in io_modes:
         t0 = time.perf_counter()
         if io == "pytree":
             jax.block_until_ready(forms[io](s0, o0))
         else:
-            jax.block_until_ready(forms[io](_pack32(s0), jnp.asarray(obs_vec(0, q_start, np.zeros(7, np.float32)))))
+            jax.block_until_ready(ps(ps.state(s0), obs_vec(0, q_start, np.zeros(7, np.float32))))
         compile_s[io] = time.perf_counter() - t0
     rows = []
     for rnd in range(rounds):
@@ -171,8 +143,8 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
             f = forms[io]
             for mode in gc_modes:
                 q, qd = q_start.copy(), np.zeros(7, np.float32)
-                s = s0 if io == "pytree" else _pack32(s0)
-                lat, cpu, e2e = [], [], []
+                s = s0 if io == "pytree" else ps.state(s0)
+                lat, cpu, e2e, t_obs, t_cmd = [], [], [], [], []
                 restore = _gc_set(mode)
                 n_gc = [st["collections"] for st in gc.get_stats()]
                 for k in range(ticks):
@@ -181,23 +153,27 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
                     t0, c0 = time.perf_counter(), time.process_time()
                     s, cmd = f(s, o)
                     jax.block_until_ready(cmd)
-                    lat.append(time.perf_counter() - t0)
+                    t1 = time.perf_counter()
+                    lat.append(t1 - t0)
                     cpu.append(time.process_time() - c0)
                     if io == "pytree":
                         q, qd = np.asarray(cmd.q), np.asarray(cmd.qd)
                     else:
-                        c = _unpack32(np.asarray(cmd), c_like, xp=np)
+                        c = ps.command(cmd)
                         q, qd = c.q, c.qd
                     e2e.append(time.perf_counter() - te)
+                    t_obs.append(t0 - te)
+                    t_cmd.append(time.perf_counter() - t1)
                 n_gc = [st["collections"] - n for st, n in zip(gc.get_stats(), n_gc)]
                 restore()
-                lat, cpu, e2e = np.array(lat) * 1e3, np.array(cpu) * 1e3, np.array(e2e) * 1e3
+                lat, cpu, e2e, t_obs, t_cmd = (np.array(x) * 1e3 for x in (lat, cpu, e2e, t_obs, t_cmd))
                 pc = lambda x, p: float(np.percentile(x, p))  # noqa: E731
                 rows.append({"K": K, "H": H, "io": io, "gc": mode, "round": rnd, "compile_s": compile_s[io],
                              "cpu_p50_ms": pc(cpu, 50), "cpu_p99_ms": pc(cpu, 99), "p50_ms": pc(lat, 50),
                              "p90_ms": pc(lat, 90), "p99_ms": pc(lat, 99), "max_ms": float(lat.max()),
                              "mean_ms": float(lat.mean()), "ticks_over_1ms": int(np.sum(lat > 1.0)),
-                             "e2e_p50_ms": pc(e2e, 50), "e2e_p99_ms": pc(e2e, 99), "gc_collections": n_gc,
+                             "e2e_p50_ms": pc(e2e, 50), "e2e_p99_ms": pc(e2e, 99), "obs_p50_ms": pc(t_obs, 50),
+                             "cmd_p50_ms": pc(t_cmd, 50), "gc_collections": n_gc,
                              "ticks": ticks, "q_final": [float(x) for x in q],
                              "lat_ms": [round(float(x), 4) for x in lat]})
     return rows

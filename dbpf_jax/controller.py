@@ -109,9 +109,11 @@ class Observation:
 
 
 def make_observation(q, qd, T_target, v_bin=(0.0, 0.0, 0.0), bin_pose=(10.0, 0.0, 0.0), weights=None,
-                     alpha_v=0.0) -> Observation:
-    """Host-side constructor with shape checks (the default bin pose parks the bin far away)."""
-    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+                     alpha_v=0.0, xp=jnp) -> Observation:
+    """Host-side constructor with shape checks (the default bin pose parks the bin far away).
+
+    xp=np keeps the arrays on the host (NumPy float32; `weights` as given), for PackedStep.observation."""
+    f = lambda x: xp.asarray(x, xp.float32)  # noqa: E731
     obs = Observation(q=f(q), qd=f(qd), T_target=f(T_target), v_bin=f(v_bin), bin_pose=f(bin_pose),
                       weights=weights if weights is not None else CostWeights.default(), alpha_v=f(alpha_v))
     for name, shape in (("q", (7,)), ("qd", (7,)), ("T_target", (4, 4)), ("v_bin", (3,)), ("bin_pose", (3,)),
@@ -239,3 +241,91 @@ def make_controller(cfg: ControllerConfig, params: ControllerParams):
         return CtrlState(mppi=ms, q_cmd=q_cmd, qd_cmd=qd_cmd, tick=state.tick + 1), cmd
 
     return init, step
+
+
+def _pack32(tree) -> jax.Array:
+    """A pytree of 32-bit and bool arrays as one uint32 vector, bit for bit (bools as 0 / 1)."""
+    def as_u32(a):
+        return a.astype(jnp.uint32) if a.dtype == jnp.bool_ else jax.lax.bitcast_convert_type(a, jnp.uint32)
+    return jnp.concatenate([as_u32(a).ravel() for a in jax.tree.leaves(tree)])
+
+
+def _unpack32(vec, like, xp=jnp):
+    """_pack32's inverse to the shapes and dtypes of `like` (arrays or ShapeDtypeStructs); xp=np for a NumPy
+    uint32 vector on the host (the leaves are then views of it)."""
+    leaves, treedef = jax.tree.flatten(like)
+    out, i = [], 0
+    for a in leaves:
+        n = int(np.prod(a.shape))
+        v = vec[i:i + n].reshape(a.shape)
+        i += n
+        if a.dtype == np.bool_:
+            out.append(v != 0)
+        else:
+            out.append(v.view(a.dtype) if xp is np else jax.lax.bitcast_convert_type(v, a.dtype))
+    return jax.tree.unflatten(treedef, out)
+
+
+class PackedStep:
+    """make_controller's step with one array each way, for a real-robot loop (one episode, one call a tick).
+
+    The step as make_controller returns it takes 23 arrays (CtrlState, Observation) and returns 15 (CtrlState,
+    Command), and the host pays for every one of them on each call, which at one episode is most of what the call
+    costs. Here the same step runs inside a jit that takes the state as one uint32 vector (kept on the device from
+    tick to tick) and the observation as one float32 vector made on the host, and returns the state and the command
+    as one uint32 vector each (benchmarks/mppi.py --io pytree,packed times both). The state is packed bit for bit
+    (the PRNG key and tick counter included), so the step computes what the pytree step computes; only XLA's
+    fusion of the program around it differs, and with it the last bits of float32 rounding.
+
+    Args:
+        step: make_controller's step (not jitted).
+        state: a CtrlState (init's) and obs: an Observation, the templates of the shapes, and of the weights'
+            structure (CostWeights.pose_lateral / env_brake given or None) every later observation must share.
+
+    Usage (one tick): ``s = ps.state(init(q, key))`` once, then ``s, c = ps(s, ps.observation(q, qd, T, ...))``,
+    ``cmd = ps.command(c)`` (a Command of NumPy arrays).
+    """
+
+    def __init__(self, step, state: CtrlState, obs: Observation):
+        self._state_like = jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.asarray(a).dtype), state)
+        self._obs_like = jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.float32), obs)
+        self._obs_def = jax.tree.structure(obs)
+        self._cmd_like = jax.eval_shape(step, state, obs)[1]
+        self._weights = None  # (the CostWeights last seen, its leaves as host float32 vectors)
+
+        def packed(state_vec, obs_vec):  # (S,) uint32, (O,) float32 -> (S,) uint32, (C,) uint32
+            s, cmd = step(_unpack32(state_vec, self._state_like),
+                          _unpack32(jax.lax.bitcast_convert_type(obs_vec, jnp.uint32), self._obs_like))
+            return _pack32(s), _pack32(cmd)
+
+        self._step = jax.jit(packed)
+
+    def state(self, state: CtrlState) -> jax.Array:
+        """A CtrlState as the packed state vector (on the device)."""
+        return jax.jit(_pack32)(state)
+
+    def ctrl_state(self, state_vec: jax.Array) -> CtrlState:
+        """The packed state vector as a CtrlState (on the device)."""
+        return jax.jit(lambda v: _unpack32(v, self._state_like))(state_vec)
+
+    def observation(self, q, qd, T_target, v_bin=(0.0, 0.0, 0.0), bin_pose=(10.0, 0.0, 0.0), weights=None,
+                    alpha_v=0.0) -> np.ndarray:
+        """make_observation's arguments (and checks) as the packed observation vector, made on the host. The
+        weights' leaves are read back once for each new CostWeights object."""
+        weights = weights if weights is not None else CostWeights.default()
+        if self._weights is None or self._weights[0] is not weights:
+            host = jax.tree.map(lambda a: np.asarray(a, np.float32), weights)
+            self._weights = (weights, host)
+        obs = make_observation(q, qd, T_target, v_bin, bin_pose, self._weights[1], alpha_v, xp=np)
+        if jax.tree.structure(obs) != self._obs_def:
+            raise ValueError("PackedStep.observation weights: must have the structure of the template's (the "
+                             f"same CostWeights fields given or None), got {jax.tree.structure(weights)}")
+        return np.concatenate([np.ravel(a) for a in jax.tree.leaves(obs)]).astype(np.float32, copy=False)
+
+    def __call__(self, state_vec: jax.Array, obs_vec) -> tuple[jax.Array, jax.Array]:
+        """One tick: (packed state, packed observation) -> (packed state, packed command), both on the device."""
+        return self._step(state_vec, obs_vec)
+
+    def command(self, cmd_vec) -> Command:
+        """The packed command as a Command of NumPy arrays (one copy from the device)."""
+        return _unpack32(np.asarray(cmd_vec), self._cmd_like, xp=np)

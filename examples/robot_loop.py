@@ -6,8 +6,9 @@ volume gives the link masses), gravity compensated, and one position servo per j
 Every 20 ms the controller takes the commanded joint state (as STORM does on a real Franka), runs one jitted MPPI
 step, and hands its (q, qd) target to Ruckig, which produces the 1 kHz jerk-limited position and velocity
 commands that the servos track; the tracking error is measured on the simulated arm.
-The target tool pose moves at 10 cm/s; the report gives the latency of the jitted step (p50, p99; compile
-time apart) and the tracking error of the simulated arm.
+The step is called as controller.PackedStep (one array each way). The target tool pose moves at 10 cm/s; the
+report gives the latency of the jitted step (p50, p99; compile time apart), of the controller's whole tick (the
+observation in, the command out), and the tracking error of the simulated arm.
 
     python examples/robot_loop.py [--seconds 6] [--samples 128] [--config dbpf|storm] [--seed 0] [--out DIR]
 
@@ -77,10 +78,11 @@ def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds
     """The loop: the controller at 50 Hz, Ruckig and the servos at 1 kHz, the target moving at 10 cm/s.
 
     on_tick(t, q (7,) measured joints, e (3,) tool minus target (m), cmd) is called after each tick.
-    Returns (latencies of the jitted step (s), tool errors (m), safe stops, Ruckig errors, compile time (s)).
+    Returns (latencies of the jitted step (s), tool errors (m), safe stops, Ruckig errors, compile time (s),
+    latencies of the controller's whole tick (s): the observation made and put on the device, the step, the
+    command read back).
     """
     init, step = C.make_controller(cfg, C.make_params(panda, "middle", 0.0))
-    step = jax.jit(step)
 
     m = mujoco.MjModel.from_xml_string(arm_mjcf(panda))
     d = mujoco.MjData(m)
@@ -94,14 +96,17 @@ def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds
     v = np.array([0.0, 0.1, 0.0])  # the target moves at 10 cm/s
     weights = CostWeights.default()
 
-    state = init(jnp.asarray(q0, jnp.float32), jax.random.PRNGKey(seed))
-    obs = C.make_observation(q0, np.zeros(7), T0, v_bin=v, weights=weights)
+    # One array each way (C.PackedStep): at one episode the host's cost of the pytree step's 23 inputs and 15
+    # outputs is most of a call's (benchmarks/mppi.py --io pytree,packed).
+    state0 = init(jnp.asarray(q0, jnp.float32), jax.random.PRNGKey(seed))
+    step = C.PackedStep(step, state0, C.make_observation(q0, np.zeros(7), T0, v_bin=v, weights=weights))
+    state = step.state(state0)
     t0 = time.perf_counter()
-    jax.block_until_ready(step(state, obs))
+    jax.block_until_ready(step(state, step.observation(q0, np.zeros(7), T0, v_bin=v, weights=weights)))
     compile_s = time.perf_counter() - t0
 
     n_ticks = int(round(seconds / cfg.dt_ctrl))
-    lat, err, stops = [], [], 0
+    lat, tick_lat, err, stops = [], [], [], 0
     for k in range(n_ticks):
         t = k * cfg.dt_ctrl
         T = T0.copy()
@@ -109,13 +114,16 @@ def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds
         # The controller plans from the commanded state (as STORM does on the real Franka); the measured state
         # only serves the error report.
         q_c, qd_c = np.array(interp.inp.current_position), np.array(interp.inp.current_velocity)
-        obs = C.make_observation(q_c, qd_c, T, v_bin=v, weights=weights)
         t1 = time.perf_counter()
+        obs = jax.device_put(step.observation(q_c, qd_c, T, v_bin=v, weights=weights))
+        t2 = time.perf_counter()
         state, cmd = step(state, obs)
-        cmd = jax.block_until_ready(cmd)
-        lat.append(time.perf_counter() - t1)
+        jax.block_until_ready(cmd)
+        lat.append(time.perf_counter() - t2)
+        cmd = step.command(cmd)
+        tick_lat.append(time.perf_counter() - t1)
         stops += int(cmd.safe_stop)
-        interp.set_target(np.asarray(cmd.q), np.asarray(cmd.qd))
+        interp.set_target(cmd.q, cmd.qd)
         for _ in range(int(round(cfg.dt_ctrl / m.opt.timestep))):  # 20 physics steps of 1 ms
             q_cmd, qd_cmd, _ = interp.step()
             d.ctrl[:7], d.ctrl[7:] = q_cmd, qd_cmd
@@ -124,7 +132,7 @@ def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds
         err.append(float(np.linalg.norm(e)))
         if on_tick is not None:
             on_tick(t + cfg.dt_ctrl, np.array(d.qpos[:7]), e, cmd)
-    return lat, err, stops, interp.errors, compile_s
+    return lat, err, stops, interp.errors, compile_s, tick_lat
 
 
 def main():
@@ -139,15 +147,16 @@ def main():
 
     panda = robot.load_panda()
     cfg = loop_config(args.config, args.samples)
-    lat, err, stops, ruckig_errors, compile_s = run_loop(panda, cfg, args.seed, args.seconds)
+    lat, err, stops, ruckig_errors, compile_s, tick_lat = run_loop(panda, cfg, args.seed, args.seconds)
     n_ticks = len(lat)
-    lat_ms = np.array(lat) * 1e3
+    lat_ms, tick_ms = np.array(lat) * 1e3, np.array(tick_lat) * 1e3
     steady = np.array(err[n_ticks // 2:])
     report = {
         "device": str(jax.devices()[0]), "config": args.config, "controller": repr(cfg),
         "samples": args.samples, "seed": args.seed, "horizon": cfg.mppi.horizon,
         "compile_s": compile_s, "step_p50_ms": float(np.percentile(lat_ms, 50)),
         "step_p99_ms": float(np.percentile(lat_ms, 99)), "step_max_ms": float(lat_ms.max()),
+        "tick_p50_ms": float(np.percentile(tick_ms, 50)), "tick_p99_ms": float(np.percentile(tick_ms, 99)),
         "ticks": n_ticks, "over_20ms": int(np.sum(lat_ms > 20.0)),
         "steady_error_mean_mm": float(steady.mean() * 1e3), "steady_error_max_mm": float(steady.max() * 1e3),
         "safe_stops": stops, "ruckig_errors": ruckig_errors,
@@ -155,7 +164,9 @@ def main():
     print(f"robot loop: {n_ticks} ticks at 50 Hz, MuJoCo at 1 kHz, K={args.samples}, H={cfg.mppi.horizon}, "
           f"--config {args.config}, {report['device']}")
     print(f"  jitted step: p50 {report['step_p50_ms']:.2f} ms, p99 {report['step_p99_ms']:.2f} ms, "
-          f"max {report['step_max_ms']:.2f} ms, {report['over_20ms']} ticks over 20 ms (compile {compile_s:.1f} s)")
+          f"max {report['step_max_ms']:.2f} ms, {report['over_20ms']} ticks over 20 ms (compile {compile_s:.1f} s); "
+          f"with the observation in and the command out p50 {report['tick_p50_ms']:.2f} ms, "
+          f"p99 {report['tick_p99_ms']:.2f} ms")
     print(f"  tool vs target moving at 10 cm/s (last half): mean {report['steady_error_mean_mm']:.1f} mm, "
           f"max {report['steady_error_max_mm']:.1f} mm; safe stops {stops}, Ruckig errors {ruckig_errors}")
     if args.out:
