@@ -98,7 +98,9 @@ def _gc_set(mode):
     return restore
 
 
-IO_MODES = ("pytree", "packed")
+IO_MODES = ("pytree", "packed", "packed_donate", "packed_pinned")
+PACKED = {"packed": {}, "packed_donate": {"donate": True},
+          "packed_pinned": {"donate": True, "io_memory": "pinned_host"}}  # io mode -> PackedStep's arguments
 
 
 def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree",)):
@@ -109,7 +111,9 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
     observation's put on the device before the clock starts, as make_observation does), CtrlState and Command out
     (15). io "packed": controller.PackedStep, the same step inside a jit that takes the state as one uint32 vector
     and the observation as one float32 vector, and returns the state and the command as one uint32 vector each
-    (2 in, 2 out; the observation's vector put on the device before the clock starts). p50/p99: the call until its
+    (2 in, 2 out; the observation's vector put on the device before the clock starts); packed_donate donates the
+    state vector; packed_pinned as well, and keeps the observation and command vectors in pinned host memory
+    (PackedStep's io_memory="pinned_host": the program copies them). p50/p99: the call until its
     command is ready. e2e: a real-robot loop's tick, from the observation's NumPy arrays (the target poses made
     before the loop) to the command's q and qd as NumPy arrays; obs and cmd: its two ends, the observation made and
     put on the device, the command read back.
@@ -122,20 +126,19 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
                                               bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w)
     s0 = init(q_start, jax.random.PRNGKey(0))
     o0 = obs(0, q_start, np.zeros(7, np.float32))
-    ps = C.PackedStep(step, s0, o0)
+    forms = {io: jax.jit(step) if io == "pytree" else C.PackedStep(step, s0, o0, **PACKED[io]) for io in io_modes}
 
-    def obs_vec(k, q, qd):
-        return ps.observation(q, qd, targets[k], v_bin=(0.0, 0.1, 0.0), bin_pose=(0.5, 0.05 + 0.002 * k, 0.0),
-                              weights=w)
+    def obs_vec(ps, k, q, qd):
+        return ps.put(ps.observation(q, qd, targets[k], v_bin=(0.0, 0.1, 0.0),
+                                     bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w))
 
-    forms = {"pytree": jax.jit(step), "packed": ps}
     compile_s = {}
-    for io in io_modes:
+    for io, f in forms.items():
         t0 = time.perf_counter()
         if io == "pytree":
-            jax.block_until_ready(forms[io](s0, o0))
+            jax.block_until_ready(f(s0, o0))
         else:
-            jax.block_until_ready(ps(ps.state(s0), obs_vec(0, q_start, np.zeros(7, np.float32))))
+            jax.block_until_ready(f(f.state(s0), obs_vec(f, 0, q_start, np.zeros(7, np.float32))))
         compile_s[io] = time.perf_counter() - t0
     rows = []
     for rnd in range(rounds):
@@ -143,13 +146,13 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
             f = forms[io]
             for mode in gc_modes:
                 q, qd = q_start.copy(), np.zeros(7, np.float32)
-                s = s0 if io == "pytree" else ps.state(s0)
+                s = s0 if io == "pytree" else f.state(s0)
                 lat, cpu, e2e, t_obs, t_cmd = [], [], [], [], []
                 restore = _gc_set(mode)
                 n_gc = [st["collections"] for st in gc.get_stats()]
                 for k in range(ticks):
                     te = time.perf_counter()
-                    o = obs(k, q, qd) if io == "pytree" else jax.device_put(obs_vec(k, q, qd))
+                    o = obs(k, q, qd) if io == "pytree" else obs_vec(f, k, q, qd)
                     t0, c0 = time.perf_counter(), time.process_time()
                     s, cmd = f(s, o)
                     jax.block_until_ready(cmd)
@@ -159,7 +162,7 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
                     if io == "pytree":
                         q, qd = np.asarray(cmd.q), np.asarray(cmd.qd)
                     else:
-                        c = ps.command(cmd)
+                        c = f.command(cmd)
                         q, qd = c.q, c.qd
                     e2e.append(time.perf_counter() - te)
                     t_obs.append(t0 - te)
@@ -250,7 +253,9 @@ def main():
                          "default), freeze (gc.freeze() after the compile), off (frozen and disabled)")
     ap.add_argument("--io", default="pytree", metavar="FORMS",
                     help="how the latency runs call the step, comma-separated, in turn: pytree (CtrlState and "
-                         "Observation in, CtrlState and Command out) or packed (one vector each way for each)")
+                         "Observation in, CtrlState and Command out), packed (controller.PackedStep: one vector "
+                         "each way for each), packed_donate (the state donated), packed_pinned (donated, the "
+                         "observation and command in pinned host memory)")
     ap.add_argument("--rounds", type=int, default=1, help="latency runs of each --gc mode, alternating")
     ap.add_argument("--floor", action="store_true",
                     help="also time a call with no work: the step's signature with zeros out, and one array in and out")

@@ -6,7 +6,7 @@ The controller side is re-exported here; it never imports the simulator. The sim
 
 from dbpf_jax.agent import DBPFConfig, make_dbpf
 from dbpf_jax.bins import BIN_SIZES, bin_cuboids, resolve_bin
-from dbpf_jax.controller import ControllerConfig, make_controller
+from dbpf_jax.controller import ControllerConfig, PackedStep, make_controller
 from dbpf_jax.costs import CostWeights
 from dbpf_jax.perception import perceive
 from dbpf_jax.poses import Candidates, pose_distance, suction_pose
@@ -19,7 +19,7 @@ from dbpf_jax.task import Ablation, TaskConfig
 
 __all__ = [
     "Ablation", "BIN_SIZES", "Candidates", "ControllerConfig", "CostWeights", "DBPFConfig", "KalmanConfig",
-    "Panda", "SelectConfig", "TaskConfig", "ToolConfig", "bin_cuboids", "jacobian", "link_poses", "load_panda",
+    "PackedStep", "Panda", "SelectConfig", "TaskConfig", "ToolConfig", "bin_cuboids", "jacobian", "link_poses", "load_panda",
     "load_tamn", "make_controller", "make_dbpf", "make_exact_scorer", "make_tamn_scorer", "perceive",
     "pose_distance", "resolve_bin", "select_pose", "sphere_positions", "suction_pose", "tool_pose",
 ]

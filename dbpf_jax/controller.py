@@ -281,32 +281,57 @@ class PackedStep:
         step: make_controller's step (not jitted).
         state: a CtrlState (init's) and obs: an Observation, the templates of the shapes, and of the weights'
             structure (CostWeights.pose_lateral / env_brake given or None) every later observation must share.
+        donate: the state vector passed in is donated (its buffer becomes the new state's; the old vector is
+            deleted by the call, so pass each one once, as a loop does).
+        io_memory: where the observation and command vectors live: "device" (each is copied by a transfer of its
+            own), or "pinned_host" (page-locked host memory; the copies are then the program's own, at its start
+            and end).
 
-    Usage (one tick): ``s = ps.state(init(q, key))`` once, then ``s, c = ps(s, ps.observation(q, qd, T, ...))``,
-    ``cmd = ps.command(c)`` (a Command of NumPy arrays).
+    Usage (one tick): ``s = ps.state(init(q, key))`` once, then ``s, c = ps(s, ps.put(ps.observation(q, qd, T,
+    ...)))`` and ``cmd = ps.command(c)`` (a Command of NumPy arrays).
     """
 
-    def __init__(self, step, state: CtrlState, obs: Observation):
+    IO_MEMORY = ("device", "pinned_host")
+
+    def __init__(self, step, state: CtrlState, obs: Observation, donate: bool = False, io_memory: str = "device"):
+        if io_memory not in self.IO_MEMORY:
+            raise ValueError(f"PackedStep io_memory: allowed {', '.join(self.IO_MEMORY)}, got {io_memory!r}")
         self._state_like = jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.asarray(a).dtype), state)
         self._obs_like = jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.float32), obs)
         self._obs_def = jax.tree.structure(obs)
         self._cmd_like = jax.eval_shape(step, state, obs)[1]
         self._weights = None  # (the CostWeights last seen, its leaves as host float32 vectors)
+        leaf = jax.tree.leaves(state)[0]
+        device = min(leaf.devices(), key=lambda d: d.id) if isinstance(leaf, jax.Array) else jax.devices()[0]
+        on_device = jax.sharding.SingleDeviceSharding(device)
+        self._io = jax.sharding.SingleDeviceSharding(device, memory_kind=io_memory)
+        pinned = io_memory == "pinned_host"
 
         def packed(state_vec, obs_vec):  # (S,) uint32, (O,) float32 -> (S,) uint32, (C,) uint32
+            if pinned:
+                obs_vec = jax.device_put(obs_vec, on_device)
             s, cmd = step(_unpack32(state_vec, self._state_like),
                           _unpack32(jax.lax.bitcast_convert_type(obs_vec, jnp.uint32), self._obs_like))
-            return _pack32(s), _pack32(cmd)
+            cmd_vec = _pack32(cmd)
+            return _pack32(s), (jax.device_put(cmd_vec, self._io) if pinned else cmd_vec)
 
-        self._step = jax.jit(packed)
+        # Shardings fixed both ways: a committed and an uncommitted input would otherwise compile the step twice.
+        self._step = jax.jit(packed, donate_argnums=(0,) if donate else (), in_shardings=(on_device, self._io),
+                             out_shardings=(on_device, self._io))
+        self._pack = jax.jit(_pack32, out_shardings=on_device)
+        self._unpack = jax.jit(lambda v: _unpack32(v, self._state_like))
+
+    def put(self, obs_vec: np.ndarray) -> jax.Array:
+        """The observation vector copied to where the step reads it (io_memory)."""
+        return jax.device_put(obs_vec, self._io)
 
     def state(self, state: CtrlState) -> jax.Array:
         """A CtrlState as the packed state vector (on the device)."""
-        return jax.jit(_pack32)(state)
+        return self._pack(state)
 
     def ctrl_state(self, state_vec: jax.Array) -> CtrlState:
         """The packed state vector as a CtrlState (on the device)."""
-        return jax.jit(lambda v: _unpack32(v, self._state_like))(state_vec)
+        return self._unpack(state_vec)
 
     def observation(self, q, qd, T_target, v_bin=(0.0, 0.0, 0.0), bin_pose=(10.0, 0.0, 0.0), weights=None,
                     alpha_v=0.0) -> np.ndarray:

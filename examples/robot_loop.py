@@ -102,7 +102,7 @@ def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds
     step = C.PackedStep(step, state0, C.make_observation(q0, np.zeros(7), T0, v_bin=v, weights=weights))
     state = step.state(state0)
     t0 = time.perf_counter()
-    jax.block_until_ready(step(state, step.observation(q0, np.zeros(7), T0, v_bin=v, weights=weights)))
+    jax.block_until_ready(step(state, step.put(step.observation(q0, np.zeros(7), T0, v_bin=v, weights=weights))))
     compile_s = time.perf_counter() - t0
 
     n_ticks = int(round(seconds / cfg.dt_ctrl))
@@ -115,7 +115,7 @@ def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds
         # only serves the error report.
         q_c, qd_c = np.array(interp.inp.current_position), np.array(interp.inp.current_velocity)
         t1 = time.perf_counter()
-        obs = jax.device_put(step.observation(q_c, qd_c, T, v_bin=v, weights=weights))
+        obs = step.put(step.observation(q_c, qd_c, T, v_bin=v, weights=weights))
         t2 = time.perf_counter()
         state, cmd = step(state, obs)
         jax.block_until_ready(cmd)

@@ -390,7 +390,8 @@ def test_task_noise_settings_are_checked(kw, field):
         C.ControllerConfig(**kw)
 
 
-def test_packed_step_is_the_pytree_step(panda):
+@pytest.mark.parametrize("donate, io_memory", [(False, "device"), (True, "pinned_host")])
+def test_packed_step_is_the_pytree_step(panda, donate, io_memory):
     """PackedStep (one array each way) against the step it wraps, called as make_controller returns it: the state
     round-trips bit for bit (PRNG key and tick counter included); a tick's command and next state agree to float32
     rounding (XLA fuses the two programs differently) and a NaN reading still gives a flagged safe stop."""
@@ -401,7 +402,7 @@ def test_packed_step_is_the_pytree_step(panda):
     w = CostWeights.default()
     s0 = init(q0, jax.random.PRNGKey(3))
     obs = C.make_observation(q0, np.zeros(7), T, v_bin=(0.0, 0.1, 0.0), bin_pose=BIN_POSE, weights=w)
-    ps = C.PackedStep(step, s0, obs)
+    ps = C.PackedStep(step, s0, obs, donate=donate, io_memory=io_memory)
     sv = ps.state(s0)
     assert sv.dtype == jnp.uint32 and sv.ndim == 1
     for a, b in zip(jax.tree.leaves(s0), jax.tree.leaves(ps.ctrl_state(sv))):
@@ -410,7 +411,8 @@ def test_packed_step_is_the_pytree_step(panda):
     assert ov.dtype == np.float32 and ov.shape == (sum(np.size(a) for a in jax.tree.leaves(obs)),)
 
     s_ref, c_ref = jax.jit(step)(s0, obs)
-    sv1, cv1 = ps(sv, ov)
+    sv1, cv1 = ps(sv, ps.put(ov))
+    assert cv1.sharding.memory_kind == io_memory and sv1.sharding.memory_kind == "device"
     cmd, s1 = ps.command(cv1), ps.ctrl_state(sv1)
     for name in ("q", "qd", "cost", "d_static", "d_dynamic", "d_self", "t_dynamic", "pen_frac"):
         np.testing.assert_allclose(getattr(cmd, name), np.asarray(getattr(c_ref, name)), rtol=1e-5, atol=1e-6,
@@ -421,7 +423,7 @@ def test_packed_step_is_the_pytree_step(panda):
 
     q_bad = q0.copy()
     q_bad[2] = np.nan
-    _, cv2 = ps(sv1, ps.observation(q_bad, np.zeros(7), T, weights=w))
+    _, cv2 = ps(sv1, ps.put(ps.observation(q_bad, np.zeros(7), T, weights=w)))
     cmd2 = ps.command(cv2)
     assert cmd2.safe_stop and np.all(np.isfinite(cmd2.q)) and np.all(np.isfinite(cmd2.qd))
     np.testing.assert_allclose(cmd2.q, cmd.q, atol=1e-6)  # held at the last command
@@ -434,5 +436,8 @@ def test_packed_step_observation_is_checked(panda):
     ps = C.PackedStep(step, init(q0, jax.random.PRNGKey(0)), C.make_observation(q0, np.zeros(7), np.eye(4)))
     with pytest.raises(ValueError, match=r"Observation\.q must have shape \(7,\)"):
         ps.observation(q0[:6], np.zeros(7), np.eye(4))
+    with pytest.raises(ValueError, match="PackedStep io_memory: allowed device, pinned_host, got 'host'"):
+        C.PackedStep(step, init(q0, jax.random.PRNGKey(0)), C.make_observation(q0, np.zeros(7), np.eye(4)),
+                     io_memory="host")
     with pytest.raises(ValueError, match="PackedStep.observation weights"):
         ps.observation(q0, np.zeros(7), np.eye(4), weights=CostWeights.default().replace(pose_lateral=1.0))
