@@ -99,8 +99,8 @@ def _gc_set(mode):
 
 
 IO_MODES = ("pytree", "packed", "packed_donate", "packed_pinned")
-PACKED = {"packed": {}, "packed_donate": {"donate": True},
-          "packed_pinned": {"donate": True, "io_memory": "pinned_host"}}  # io mode -> PackedStep's arguments
+PACKED = {"packed": {"donate": False, "io_memory": "device"}, "packed_donate": {"donate": True, "io_memory": "device"},
+          "packed_pinned": {"donate": True, "io_memory": "pinned_host"}}  # io mode -> PackedStep's (the default)
 
 
 def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree",)):

@@ -272,8 +272,11 @@ class PackedStep:
     The step as make_controller returns it takes 23 arrays (CtrlState, Observation) and returns 15 (CtrlState,
     Command), and the host pays for every one of them on each call, which at one episode is most of what the call
     costs. Here the same step runs inside a jit that takes the state as one uint32 vector (kept on the device from
-    tick to tick) and the observation as one float32 vector made on the host, and returns the state and the command
-    as one uint32 vector each (benchmarks/mppi.py --io pytree,packed times both). The state is packed bit for bit
+    tick to tick, donated) and the observation as one float32 vector made on the host, and returns the state and the
+    command as one uint32 vector each, the observation and command in pinned host memory, so their copies are the
+    program's own. On an H100 at K = 500, H = 30 this cut one episode's step from p50 1.43-1.47 / p99 1.94-2.10 ms
+    to 0.58-0.67 / 0.81-0.93 ms, and the tick with the observation made and the command read from 4.9-5.0 to
+    1.07-1.17 ms (benchmarks/mppi.py --io pytree,packed,packed_donate,packed_pinned). The state is packed bit for bit
     (the PRNG key and tick counter included), so the step computes what the pytree step computes; only XLA's
     fusion of the program around it differs, and with it the last bits of float32 rounding.
 
@@ -282,10 +285,10 @@ class PackedStep:
         state: a CtrlState (init's) and obs: an Observation, the templates of the shapes, and of the weights'
             structure (CostWeights.pose_lateral / env_brake given or None) every later observation must share.
         donate: the state vector passed in is donated (its buffer becomes the new state's; the old vector is
-            deleted by the call, so pass each one once, as a loop does).
-        io_memory: where the observation and command vectors live: "device" (each is copied by a transfer of its
-            own), or "pinned_host" (page-locked host memory; the copies are then the program's own, at its start
-            and end).
+            deleted by the call, so pass each one once, as a loop does). False keeps it (ctrl_state can read it).
+        io_memory: where the observation and command vectors live: "pinned_host" (page-locked host memory; the
+            copies are then the program's own, at its start and end), or "device" (each copied by a transfer of
+            its own: 0.35-0.45 ms more a tick on that H100).
 
     Usage (one tick): ``s = ps.state(init(q, key))`` once, then ``s, c = ps(s, ps.put(ps.observation(q, qd, T,
     ...)))`` and ``cmd = ps.command(c)`` (a Command of NumPy arrays).
@@ -293,7 +296,8 @@ class PackedStep:
 
     IO_MEMORY = ("device", "pinned_host")
 
-    def __init__(self, step, state: CtrlState, obs: Observation, donate: bool = False, io_memory: str = "device"):
+    def __init__(self, step, state: CtrlState, obs: Observation, donate: bool = True,
+                 io_memory: str = "pinned_host"):
         if io_memory not in self.IO_MEMORY:
             raise ValueError(f"PackedStep io_memory: allowed {', '.join(self.IO_MEMORY)}, got {io_memory!r}")
         self._state_like = jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.asarray(a).dtype), state)

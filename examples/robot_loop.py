@@ -96,14 +96,16 @@ def run_loop(panda: robot.Panda, cfg: C.ControllerConfig, seed: int = 0, seconds
     v = np.array([0.0, 0.1, 0.0])  # the target moves at 10 cm/s
     weights = CostWeights.default()
 
-    # One array each way (C.PackedStep): at one episode the host's cost of the pytree step's 23 inputs and 15
-    # outputs is most of a call's (benchmarks/mppi.py --io pytree,packed).
+    # One array each way (C.PackedStep: the state donated, the observation and command in pinned host memory): at
+    # one episode the host's cost of the pytree step's 23 inputs and 15 outputs and their transfers is most of a
+    # tick's (benchmarks/mppi.py --io pytree,packed_pinned).
     state0 = init(jnp.asarray(q0, jnp.float32), jax.random.PRNGKey(seed))
     step = C.PackedStep(step, state0, C.make_observation(q0, np.zeros(7), T0, v_bin=v, weights=weights))
-    state = step.state(state0)
-    t0 = time.perf_counter()
-    jax.block_until_ready(step(state, step.put(step.observation(q0, np.zeros(7), T0, v_bin=v, weights=weights))))
+    t0 = time.perf_counter()  # the compile, on a state vector of its own (the call donates the one it is given)
+    jax.block_until_ready(step(step.state(state0),
+                               step.put(step.observation(q0, np.zeros(7), T0, v_bin=v, weights=weights))))
     compile_s = time.perf_counter() - t0
+    state = step.state(state0)
 
     n_ticks = int(round(seconds / cfg.dt_ctrl))
     lat, tick_lat, err, stops = [], [], [], 0
