@@ -288,7 +288,8 @@ class PackedStep:
             deleted by the call, so pass each one once, as a loop does). False keeps it (ctrl_state can read it).
         io_memory: where the observation and command vectors live: "pinned_host" (page-locked host memory; the
             copies are then the program's own, at its start and end), or "device" (each copied by a transfer of
-            its own: 0.35-0.45 ms more a tick on that H100).
+            its own: on that H100 0.35-0.45 ms more a step, 1.1-1.2 ms more a tick with the observation made and
+            the command read).
 
     Usage (one tick): ``s = ps.state(init(q, key))`` once, then ``s, c = ps(s, ps.put(ps.observation(q, qd, T,
     ...)))`` and ``cmd = ps.command(c)`` (a Command of NumPy arrays).
