@@ -306,6 +306,7 @@ class PackedStep:
         self._obs_def = jax.tree.structure(obs)
         self._cmd_like = jax.eval_shape(step, state, obs)[1]
         self._weights = None  # (the CostWeights last seen, its leaves as host float32 vectors)
+        self._default_weights = CostWeights.default()  # weights=None: one object, so read back once
         leaf = jax.tree.leaves(state)[0]
         device = min(leaf.devices(), key=lambda d: d.id) if isinstance(leaf, jax.Array) else jax.devices()[0]
         on_device = jax.sharding.SingleDeviceSharding(device)
@@ -342,7 +343,7 @@ class PackedStep:
                     alpha_v=0.0) -> np.ndarray:
         """make_observation's arguments (and checks) as the packed observation vector, made on the host. The
         weights' leaves are read back once for each new CostWeights object."""
-        weights = weights if weights is not None else CostWeights.default()
+        weights = weights if weights is not None else self._default_weights
         if self._weights is None or self._weights[0] is not weights:
             host = jax.tree.map(lambda a: np.asarray(a, np.float32), weights)
             self._weights = (weights, host)
@@ -353,7 +354,8 @@ class PackedStep:
         return np.concatenate([np.ravel(a) for a in jax.tree.leaves(obs)]).astype(np.float32, copy=False)
 
     def __call__(self, state_vec: jax.Array, obs_vec) -> tuple[jax.Array, jax.Array]:
-        """One tick: (packed state, packed observation) -> (packed state, packed command), both on the device."""
+        """One tick: (packed state, packed observation) -> (packed state on the device, packed command in
+        io_memory)."""
         return self._step(state_vec, obs_vec)
 
     def command(self, cmd_vec) -> Command:

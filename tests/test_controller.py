@@ -434,6 +434,8 @@ def test_packed_step_observation_is_checked(panda):
                                    C.make_params(panda, "middle", 0.0))
     q0 = np.asarray(robot.Q_HOME, np.float32)
     ps = C.PackedStep(step, init(q0, jax.random.PRNGKey(0)), C.make_observation(q0, np.zeros(7), np.eye(4)))
+    a, b = ps.observation(q0, np.zeros(7), np.eye(4)), ps.observation(q0, np.zeros(7), np.eye(4))
+    assert np.array_equal(a, b) and ps._weights[0] is ps._default_weights  # weights=None: read back once
     with pytest.raises(ValueError, match=r"Observation\.q must have shape \(7,\)"):
         ps.observation(q0[:6], np.zeros(7), np.eye(4))
     with pytest.raises(ValueError, match="PackedStep io_memory: allowed device, pinned_host, got 'host'"):
