@@ -22,8 +22,9 @@ gc.freeze() after a full collection, as a real-time loop does once it is warm; o
 its ticks' latencies (lat_ms), its tail (p90, p99, max, ticks over 1 ms) and the collections that ran in it.
 --io pytree,packed times the step also inside a jit that takes and returns one vector for the state and one for
 the observation or command (2 arrays in, 2 out, against 23 and 15), and every row an end-to-end tick (e2e: from the
-observation's NumPy arrays to the command's). --floor adds what a call with no work costs, timed the same way (call_floor: the step's signature, zeros out; one
-array in and out): the step's latency less the first is its kernels' and their gaps' share.
+observation's NumPy arrays to the command's). --floor adds what a call with no work costs, timed the same way
+(call_floor: the step's signature, zeros out; one array in and out): the step's latency less the first is its
+kernels' and their gaps' share.
 """
 
 from __future__ import annotations
@@ -122,15 +123,14 @@ def latency(panda, K, ticks, H=30, gc_modes=("on",), rounds=1, io_modes=("pytree
     q_start = np.asarray(robot.Q_HOME, np.float32) + np.array([-0.4, 0, 0, 0, 0, 0, 0], np.float32)
     w = weights()
     targets = [target_pose(panda, q_start, 0.02 * k) for k in range(ticks)]
-    obs = lambda k, q, qd: C.make_observation(q, qd, targets[k], v_bin=(0.0, 0.1, 0.0),  # noqa
-                                              bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w)
+    scene = lambda k: dict(v_bin=(0.0, 0.1, 0.0), bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w)  # noqa: E731
+    obs = lambda k, q, qd: C.make_observation(q, qd, targets[k], **scene(k))  # noqa: E731
     s0 = init(q_start, jax.random.PRNGKey(0))
     o0 = obs(0, q_start, np.zeros(7, np.float32))
     forms = {io: jax.jit(step) if io == "pytree" else C.PackedStep(step, s0, o0, **PACKED[io]) for io in io_modes}
 
     def obs_vec(ps, k, q, qd):
-        return ps.put(ps.observation(q, qd, targets[k], v_bin=(0.0, 0.1, 0.0),
-                                     bin_pose=(0.5, 0.05 + 0.002 * k, 0.0), weights=w))
+        return ps.put(ps.observation(q, qd, targets[k], **scene(k)))
 
     compile_s = {}
     for io, f in forms.items():
@@ -196,7 +196,7 @@ def call_floor(panda, K, ticks, H=30):
     same = jax.jit(lambda s, o: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))
     one = jax.jit(lambda x: x + 1.0)
     rows = []
-    for name, f, arg in (("same_signature", lambda s, o: same(s, o), lambda k: (s, obs(k))),
+    for name, f, arg in (("same_signature", same, lambda k: (s, obs(k))),
                          ("one_array", lambda s, x: (s, one(x)), lambda k: (s, np.full(64, k, np.float32)))):
         jax.block_until_ready(f(*arg(0)))
         lat = []
@@ -256,17 +256,17 @@ def main():
                          "Observation in, CtrlState and Command out), packed (controller.PackedStep: one vector "
                          "each way for each), packed_donate (the state donated), packed_pinned (donated, the "
                          "observation and command in pinned host memory)")
-    ap.add_argument("--rounds", type=int, default=1, help="latency runs of each --gc mode, alternating")
+    ap.add_argument("--rounds", type=int, default=1, help="latency runs of each --io form and --gc mode, alternating")
     ap.add_argument("--floor", action="store_true",
                     help="also time a call with no work: the step's signature with zeros out, and one array in and out")
     args = ap.parse_args()
-    gc_modes, io_modes = tuple(args.gc.split(",")), tuple(args.io.split(","))
-    bad = [m for m in io_modes if m not in IO_MODES]
-    if bad:
-        ap.error(f"--io: allowed {', '.join(IO_MODES)} (comma-separated), got {', '.join(bad)}")
-    bad = [m for m in gc_modes if m not in GC_MODES]
-    if bad:
-        ap.error(f"--gc: allowed {', '.join(GC_MODES)} (comma-separated), got {', '.join(bad)}")
+    def modes(flag, value, allowed):
+        bad = [m for m in value.split(",") if m not in allowed]
+        if bad:
+            ap.error(f"--{flag}: allowed {', '.join(allowed)} (comma-separated), got {', '.join(bad)}")
+        return tuple(value.split(","))
+
+    gc_modes, io_modes = modes("gc", args.gc, GC_MODES), modes("io", args.io, IO_MODES)
     if args.rounds < 1:
         ap.error(f"--rounds: at least 1, got {args.rounds}")
     try:

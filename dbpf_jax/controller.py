@@ -250,19 +250,23 @@ def _pack32(tree) -> jax.Array:
     return jnp.concatenate([as_u32(a).ravel() for a in jax.tree.leaves(tree)])
 
 
-def _unpack32(vec, like, xp=jnp):
-    """_pack32's inverse to the shapes and dtypes of `like` (arrays or ShapeDtypeStructs); xp=np for a NumPy
-    uint32 vector on the host (the leaves are then views of it)."""
+def _layout(like):
+    """The treedef of `like` (arrays or ShapeDtypeStructs) and each leaf's (shape, dtype, size), for _unpack32."""
     leaves, treedef = jax.tree.flatten(like)
+    return treedef, [(a.shape, np.dtype(a.dtype), int(np.prod(a.shape))) for a in leaves]
+
+
+def _unpack32(vec, layout, xp=jnp):
+    """_pack32's inverse to a _layout; xp=np for a NumPy uint32 vector on the host (the leaves are then views of it)."""
+    treedef, leaves = layout
     out, i = [], 0
-    for a in leaves:
-        n = int(np.prod(a.shape))
-        v = vec[i:i + n].reshape(a.shape)
+    for shape, dtype, n in leaves:
+        v = vec[i:i + n].reshape(shape)
         i += n
-        if a.dtype == np.bool_:
+        if dtype == np.bool_:
             out.append(v != 0)
         else:
-            out.append(v.view(a.dtype) if xp is np else jax.lax.bitcast_convert_type(v, a.dtype))
+            out.append(v.view(dtype) if xp is np else jax.lax.bitcast_convert_type(v, dtype))
     return jax.tree.unflatten(treedef, out)
 
 
@@ -301,11 +305,11 @@ class PackedStep:
                  io_memory: str = "pinned_host"):
         if io_memory not in self.IO_MEMORY:
             raise ValueError(f"PackedStep io_memory: allowed {', '.join(self.IO_MEMORY)}, got {io_memory!r}")
-        self._state_like = jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.asarray(a).dtype), state)
-        self._obs_like = jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.float32), obs)
-        self._obs_def = jax.tree.structure(obs)
-        self._cmd_like = jax.eval_shape(step, state, obs)[1]
-        self._weights = None  # (the CostWeights last seen, its leaves as host float32 vectors)
+        self._state = _layout(jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.asarray(a).dtype), state))
+        self._obs = _layout(jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.float32), obs))
+        self._cmd = _layout(jax.eval_shape(step, state, obs)[1])
+        self._weights_def = jax.tree.structure(obs.weights)
+        self._weights = None  # (the CostWeights last seen, its leaves as host float32 arrays)
         self._default_weights = CostWeights.default()  # weights=None: one object, so read back once
         leaf = jax.tree.leaves(state)[0]
         device = min(leaf.devices(), key=lambda d: d.id) if isinstance(leaf, jax.Array) else jax.devices()[0]
@@ -316,8 +320,8 @@ class PackedStep:
         def packed(state_vec, obs_vec):  # (S,) uint32, (O,) float32 -> (S,) uint32, (C,) uint32
             if pinned:
                 obs_vec = jax.device_put(obs_vec, on_device)
-            s, cmd = step(_unpack32(state_vec, self._state_like),
-                          _unpack32(jax.lax.bitcast_convert_type(obs_vec, jnp.uint32), self._obs_like))
+            s, cmd = step(_unpack32(state_vec, self._state),
+                          _unpack32(jax.lax.bitcast_convert_type(obs_vec, jnp.uint32), self._obs))
             cmd_vec = _pack32(cmd)
             return _pack32(s), (jax.device_put(cmd_vec, self._io) if pinned else cmd_vec)
 
@@ -325,7 +329,7 @@ class PackedStep:
         self._step = jax.jit(packed, donate_argnums=(0,) if donate else (), in_shardings=(on_device, self._io),
                              out_shardings=(on_device, self._io))
         self._pack = jax.jit(_pack32, out_shardings=on_device)
-        self._unpack = jax.jit(lambda v: _unpack32(v, self._state_like))
+        self._unpack = jax.jit(lambda v: _unpack32(v, self._state))
 
     def put(self, obs_vec: np.ndarray) -> jax.Array:
         """The observation vector copied to where the step reads it (io_memory)."""
@@ -344,13 +348,12 @@ class PackedStep:
         """make_observation's arguments (and checks) as the packed observation vector, made on the host. The
         weights' leaves are read back once for each new CostWeights object."""
         weights = weights if weights is not None else self._default_weights
-        if self._weights is None or self._weights[0] is not weights:
-            host = jax.tree.map(lambda a: np.asarray(a, np.float32), weights)
-            self._weights = (weights, host)
+        if self._weights is None or self._weights[0] is not weights:  # checked and read back once an object
+            if jax.tree.structure(weights) != self._weights_def:
+                raise ValueError("PackedStep.observation weights: must have the structure of the template's (the "
+                                 f"same CostWeights fields given or None), got {jax.tree.structure(weights)}")
+            self._weights = (weights, jax.tree.map(lambda a: np.asarray(a, np.float32), weights))
         obs = make_observation(q, qd, T_target, v_bin, bin_pose, self._weights[1], alpha_v, xp=np)
-        if jax.tree.structure(obs) != self._obs_def:
-            raise ValueError("PackedStep.observation weights: must have the structure of the template's (the "
-                             f"same CostWeights fields given or None), got {jax.tree.structure(weights)}")
         return np.concatenate([np.ravel(a) for a in jax.tree.leaves(obs)]).astype(np.float32, copy=False)
 
     def __call__(self, state_vec: jax.Array, obs_vec) -> tuple[jax.Array, jax.Array]:
@@ -360,4 +363,4 @@ class PackedStep:
 
     def command(self, cmd_vec) -> Command:
         """The packed command as a Command of NumPy arrays (one copy from the device)."""
-        return _unpack32(np.asarray(cmd_vec), self._cmd_like, xp=np)
+        return _unpack32(np.asarray(cmd_vec), self._cmd, xp=np)
