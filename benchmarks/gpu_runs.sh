@@ -10,6 +10,8 @@
 #   bench     benchmarks/closed_loop.py --full and env_throughput.py at 4096 / 8192 episodes (BENCH_BATCHES; BENCH_GROUP=G:
 #             the loop's controller G episodes at a time)
 #   mppi      benchmarks/mppi.py --full at DBPF's controller settings and at STORM's (--config storm)
+#   tam       benchmarks/tam.py --full --latency TAM_CALLS (500) --rounds 3: exact TAM vs TAMN at 1 and 256 episodes,
+#             and one episode's call of each form (TAMN folded and plain, exact TAM, no work) in alternating rounds
 #   profile   benchmarks/loop_profile.py --full: one closed-loop tick part by part at 500 episodes (PROFILE_TRACE=1:
 #             and per XLA op, where the controller's and the env step's device time goes)
 #   stability benchmarks/mjx_stability.py: physics-only blow-ups under physics variants, float32 and float64
@@ -326,6 +328,9 @@ for stage in "$@"; do
           if [ -n "${MPPI_VARIANTS:-}" ]; then collect_json "$OUT/mppi_variants.json" "$vdir"/*/mppi*.json; fi
         done
       done ;;
+    tam)  # no MJX, no Warp: a call with .whl .gpu .gl only
+      python3 benchmarks/tam.py --full --latency "${TAM_CALLS:-500}" --rounds 3 --out "$OUT" > "$OUT/tam.log" 2>&1
+      tail -20 "$OUT/tam.log" ;;
     ab)  # AB_NAME: a subfolder of $OUT for its JSON (two A/Bs of one config in one call). AB_VARIANTS="v1;v2;..."
       # runs each variant in its own process at once (AB_ARGS then holds only the rest, e.g. "--config table1"),
       # so their compiles and batches overlap on the GPU, and joins their files into agent_ab_merged.json

@@ -5,6 +5,12 @@
 
 Compile time is reported apart from run time; every timing blocks on the outputs. Also times the whole
 selection (Eq. 4) with each scorer.
+
+--latency N: one episode's 1,024-pose call, N timed calls each of TAMN as shipped (``make_tamn_scorer``'s folded
+first layer), TAMN in its plain form (``fold_input=False``: transform, encode, the network), exact TAM and a call with
+no work on the same input (``T[..., 0, 0]``: what a dispatch and its sync cost), in alternating rounds (--rounds),
+with p50, p99 and min; each with the number of instructions in its compiled entry computation (roughly its kernel
+launches on a GPU).
 """
 
 from __future__ import annotations
@@ -29,7 +35,12 @@ def main(argv=None) -> int:
     ap.add_argument("--full", action="store_true", help="GPU scale (256 episodes)")
     ap.add_argument("--candidates", type=int, default=1024)
     ap.add_argument("--weights", type=Path, default=None, help="folder with tamn.msgpack (default: shipped)")
+    ap.add_argument("--latency", type=int, default=0, metavar="N",
+                    help="also time one episode's call N times a round for each form (0: not)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds of --latency")
     args = ap.parse_args(argv)
+    if args.latency < 0 or args.rounds < 1:
+        ap.error(f"--latency must be >= 0 and --rounds >= 1, got {args.latency} and {args.rounds}")
 
     import jax
     import jax.numpy as jnp
@@ -69,6 +80,7 @@ def main(argv=None) -> int:
             rows.append({"what": "select (Eq. 4)", "scorer": name, "episodes": E, "candidates": n,
                          "compile_s": c, "run_s": r})
             print(rows[-1], flush=True)
+    latency = one_episode_latency(panda, model, n, args.latency, args.rounds) if args.latency else None
     speedup = {}
     for what in ("scores", "select (Eq. 4)"):
         for E in batches:
@@ -77,11 +89,59 @@ def main(argv=None) -> int:
             if a and b:
                 speedup[f"{what}, {E} episodes"] = a[0]["run_s"] / b[0]["run_s"]
     result = {"device": device, "backend": jax.default_backend(), "rows": rows, "speedup_tamn_over_exact": speedup,
-              "tam_config": tam.TamConfig().__dict__, "tamn": {"width": model.width, "depth": model.depth}}
+              "tam_config": tam.TamConfig().__dict__, "tamn": {"width": model.width, "depth": model.depth},
+              "latency": latency}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "tam.json").write_text(json.dumps(result, indent=1))
     print(json.dumps(speedup, indent=1))
     return 0
+
+
+def entry_instructions(compiled) -> int:
+    """Instructions of a compiled program's entry computation that do work (not parameters, constants, bitcasts
+    or tuples): on a GPU each is about one kernel launch or library call."""
+    text = compiled.as_text()
+    entry = text[text.index("ENTRY"):].split("\n}", 1)[0].splitlines()[1:]
+    idle = (" parameter(", " constant(", " bitcast(", " tuple(", " get-tuple-element(")
+    return sum(1 for line in entry if " = " in line and not any(k in line for k in idle))
+
+
+def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
+    """One episode's call of each form, `calls` times a round, the forms in turn for `rounds` rounds, one compile
+    each; every call blocked on its output."""
+    import time
+
+    import jax
+    import numpy as np
+
+    from dbpf_jax import tam, tamn
+
+    T = tamn.sample_poses(jax.random.PRNGKey(1), n, model.workspace)
+    forms = {"TAMN": tamn.make_tamn_scorer(model), "TAMN (plain)": tamn.make_tamn_scorer(model, fold_input=False),
+             "exact TAM": tam.make_exact_scorer(panda), "no work": lambda T: T[..., 0, 0]}
+    jitted, out = {}, {}
+    for name, f in forms.items():
+        t0 = time.perf_counter()
+        compiled = jax.jit(f).lower(T).compile()
+        jax.block_until_ready(compiled(T))
+        jitted[name] = compiled
+        out[name] = {"compile_s": time.perf_counter() - t0, "instructions": entry_instructions(compiled), "ms": []}
+    for _ in range(rounds):
+        for name, f in jitted.items():
+            k = max(calls // 20, 3) if name == "exact TAM" else calls  # ~10 ms a call on a GPU, seconds on a CPU
+            for _ in range(k):
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(T))
+                out[name]["ms"].append((time.perf_counter() - t0) * 1e3)
+    for name, r in out.items():
+        ms = np.asarray(r["ms"])
+        r.update(p50_ms=float(np.median(ms)), p99_ms=float(np.percentile(ms, 99)), min_ms=float(ms.min()),
+                 calls=len(ms))
+        print(name, {k: v for k, v in r.items() if k != "ms"}, flush=True)
+    ex = out["exact TAM"]["p50_ms"]
+    speed = {name: ex / out[name]["p50_ms"] for name in ("TAMN", "TAMN (plain)")}
+    print("exact TAM p50 / TAMN p50:", speed, flush=True)
+    return {"candidates": n, "rounds": rounds, "forms": out, "speedup_p50": speed}
 
 
 if __name__ == "__main__":

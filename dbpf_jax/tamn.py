@@ -377,16 +377,58 @@ def load_tamn(path: Path | None = None, name: str = "tamn") -> TamnModel:
     return TamnModel(params=params, width=meta["width"], depth=meta["depth"], workspace=ws, meta=meta)
 
 
-def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None):
+def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None, fold_input: bool = True):
     """A scorer for ``dbpf_jax.select``: tool poses T_world_tool (B, 4, 4) -> TAM scores (B, 128) in [-1, 1]
-    from the network; poses outside the training workspace score -1."""
+    from the network; poses outside the training workspace score -1.
+
+    ``fold_input`` (default): the base transform and ``encode``'s scaling, both linear in the pose's entries, are
+    folded (in float64, once) into the first layer's weights, so the first layer is one (B, 16) x (16, width)
+    matmul of the flattened poses plus the shoulder-distance term; only that distance and the workspace mask are
+    computed per pose, elementwise. The plain form (``fold_input=False``: transform, ``encode``, the network as
+    trained) computes the same function; XLA splits its concatenated encoding into one matmul per piece, so the
+    plain form launches more kernels, which is what a one-episode call on a GPU pays for (benchmarks/tam.py)."""
     net = TAMN(model.width, model.depth)
-    T_base_world = jnp.eye(4) if T_world_base is None else jnp.linalg.inv(T_world_base)
+    T_bw = np.eye(4) if T_world_base is None else np.linalg.inv(np.asarray(T_world_base, np.float64))
     params, ws = model.params, model.workspace
+    if not fold_input:
+        T_base_world = jnp.asarray(T_bw, jnp.float32)
+
+        def plain(T_world_tool: jax.Array) -> jax.Array:
+            T = jnp.einsum("ab,...bc->...ac", T_base_world, T_world_tool)
+            y = jnp.clip(net.apply({"params": params}, encode(T, ws)), -1.0, 1.0)
+            return jnp.where(in_workspace(T, ws)[..., None], y, -1.0)
+
+        return plain
+
+    # encode(T_bw @ T)[:9] = flat(T) @ L + c: p_base = T_bw @ T[:, 3], z_base = T_bw @ T[:, 2] (T[3, 2:] = 0, 1)
+    lo, hi = (np.asarray(b, np.float64) for b in ws.bounds())
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    P, Z = np.zeros((16, 3)), np.zeros((16, 3))
+    for j in range(4):
+        P[4 * j + 3], Z[4 * j + 2] = T_bw[:3, j], T_bw[:3, j]
+    L = np.concatenate([P / half, Z, (P - FLANGE_BACK * Z) / half], axis=1)  # (16, 9)
+    c = np.concatenate([-mid / half, np.zeros(3), -mid / half])
+    W0, b0 = (np.asarray(params["Dense_0"][k], np.float64) for k in ("kernel", "bias"))  # (10, width), (width,)
+    W16 = jnp.asarray(L @ W0[:9], jnp.float32)
+    w_r = jnp.asarray(W0[9] / 0.3, jnp.float32)  # the distance input (r - 0.7) / 0.3
+    b = jnp.asarray(b0 + c @ W0[:9] - 0.7 / 0.3 * W0[9], jnp.float32)
+    R, t = jnp.asarray(T_bw[:3, :3], jnp.float32), jnp.asarray(T_bw[:3, 3], jnp.float32)
+    cos_max = math.cos(math.radians(ws.max_tilt_deg)) - 1e-3
+    lo_m, hi_m = jnp.asarray(lo - 1e-3, jnp.float32), jnp.asarray(hi + 1e-3, jnp.float32)
+    shoulder = jnp.asarray(SHOULDER, jnp.float32)
+    rest = [params[f"Dense_{i}"] for i in range(1, model.depth + 1)]
 
     def scorer(T_world_tool: jax.Array) -> jax.Array:
-        T = jnp.einsum("ab,...bc->...ac", T_base_world, T_world_tool)
-        y = jnp.clip(net.apply({"params": params}, encode(T, ws)), -1.0, 1.0)
-        return jnp.where(in_workspace(T, ws)[..., None], y, -1.0)
+        # the base-frame position and approach axis as sums of products (a 3 x 3 product is not worth a kernel)
+        col = lambda k: sum(R[:, j] * T_world_tool[..., j, k, None] for j in range(3))  # noqa: E731
+        p, z = col(3) + t, col(2)
+        d = p - FLANGE_BACK * z - shoulder
+        r = jnp.sqrt(d[..., 0:1] ** 2 + d[..., 1:2] ** 2 + d[..., 2:3] ** 2)
+        ok = jnp.all((p >= lo_m) & (p <= hi_m), axis=-1) & (-z[..., 2] >= cos_max)  # = in_workspace
+        x = nn.gelu(T_world_tool.reshape(*T_world_tool.shape[:-2], 16) @ W16 + r * w_r + b)
+        for layer in rest[:-1]:
+            x = nn.gelu(x @ layer["kernel"] + layer["bias"])
+        y = jnp.clip(x @ rest[-1]["kernel"] + rest[-1]["bias"], -1.0, 1.0)
+        return jnp.where(ok[..., None], y, -1.0)
 
     return scorer

@@ -111,6 +111,47 @@ def test_shipped_tamn_matches_exact_tam_on_held_out_poses(exact_batch):
     np.testing.assert_array_equal(np.asarray(scorer(T.at[:, 0, 3].add(2.0))), -1.0)
 
 
+def _tamn_numpy(model, T_world_base, T_world_tool):
+    """The network as trained, in float64 NumPy: base transform, encode, Dense + tanh-GELU layers, clip, mask."""
+    T = np.linalg.inv(T_world_base) @ np.asarray(T_world_tool, np.float64)
+    ws = model.workspace
+    lo, hi = np.array([ws.x[0], ws.y[0], ws.z[0]]), np.array([ws.x[1], ws.y[1], ws.z[1]])
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    p, z = T[:, :3, 3], T[:, :3, 2]
+    w = p - tamn.FLANGE_BACK * z
+    r = np.linalg.norm(w - np.array(tamn.SHOULDER), axis=1, keepdims=True)
+    x = np.concatenate([(p - mid) / half, z, (w - mid) / half, (r - 0.7) / 0.3], axis=1)
+    for i in range(model.depth + 1):
+        layer = {k: np.asarray(v, np.float64) for k, v in model.params[f"Dense_{i}"].items()}
+        x = x @ layer["kernel"] + layer["bias"]
+        if i < model.depth:
+            x = 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x**3)))
+    ok = np.all((p >= lo - 1e-3) & (p <= hi + 1e-3), axis=1) & (-T[:, 2, 2] >= np.cos(np.radians(ws.max_tilt_deg)) - 1e-3)
+    return np.where(ok[:, None], np.clip(x, -1, 1), -1.0), ok
+
+
+@pytest.mark.parametrize("name", ["tamn", "tamn_cell"])
+def test_tamn_scorer_forms_match_the_network_in_numpy(name):
+    """The folded scorer (base transform and encoding inside the first layer) and the plain one both compute the
+    trained network: against float64 NumPy, on poses in a rotated, shifted base's world frame, a quarter of them
+    moved out of the box or tilted past the cone."""
+    model = tamn.load_tamn(name=name)
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    T_wb = np.array([[c, -s_, 0, 0.2], [s_, c, 0, -0.1], [0, 0, 1, 0.05], [0, 0, 0, 1]])
+    T = np.asarray(tamn.sample_poses(jax.random.PRNGKey(7), 512, model.workspace), np.float64)
+    T[::8, 1, 3] += 0.5  # out of the box
+    tilt = np.array([[1, 0, 0], [0, np.cos(1.2), -np.sin(1.2)], [0, np.sin(1.2), np.cos(1.2)]])
+    T[4::8, :3, :3] = tilt @ T[4::8, :3, :3]  # most of these past 60 deg
+    T_world = T_wb @ T
+    want, ok = _tamn_numpy(model, T_wb, T_world)
+    assert 0.1 < 1 - ok.mean() < 0.3 and (want[ok] > -1).any()
+    for fold in (True, False):
+        got = np.asarray(jax.jit(tamn.make_tamn_scorer(model, jnp.asarray(T_wb, jnp.float32), fold))(
+            jnp.asarray(T_world, jnp.float32)))
+        np.testing.assert_array_equal(got[~ok], -1.0)
+        np.testing.assert_allclose(got, want, atol=2e-4, err_msg=f"fold_input={fold}")
+
+
 def test_shipped_cell_tamn_decides_reachability(exact_batch):
     """The CPU-sized network for the simulated cell (30,000 poses; MSE above the paper's goal, see
     train/README.md) must at least tell reachable from unreachable poses, which is what selection gates on."""
