@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -97,13 +98,15 @@ def main(argv=None) -> int:
     return 0
 
 
-def entry_instructions(compiled) -> int:
+def entry_instructions(compiled) -> list[str]:
     """Instructions of a compiled program's entry computation that do work (not parameters, constants, bitcasts
-    or tuples): on a GPU each is about one kernel launch or library call."""
+    or tuples), each cut at its operands: on a GPU each is about one kernel launch or library call."""
     text = compiled.as_text()
     entry = text[text.index("ENTRY"):].split("\n}", 1)[0].splitlines()[1:]
     idle = (" parameter(", " constant(", " bitcast(", " tuple(", " get-tuple-element(")
-    return sum(1 for line in entry if " = " in line and not any(k in line for k in idle))
+    tags = re.compile(r'(kind=k\w+|custom_call_target="[^"]+"|"kind":"\w+")')
+    return [" ".join([line.strip().split("(", 1)[0], *tags.findall(line)]) for line in entry
+            if " = " in line and not any(k in line for k in idle)]
 
 
 def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
@@ -125,7 +128,9 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
         compiled = jax.jit(f).lower(T).compile()
         jax.block_until_ready(compiled(T))
         jitted[name] = compiled
-        out[name] = {"compile_s": time.perf_counter() - t0, "instructions": entry_instructions(compiled), "ms": []}
+        ops = entry_instructions(compiled)
+        out[name] = {"compile_s": time.perf_counter() - t0, "instructions": len(ops), "ms": [],
+                     "entry": ops if len(ops) <= 40 else ops[:40] + ["..."]}
     for _ in range(rounds):
         for name, f in jitted.items():
             k = max(calls // 20, 3) if name == "exact TAM" else calls  # ~10 ms a call on a GPU, seconds on a CPU
@@ -137,7 +142,7 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
         ms = np.asarray(r["ms"])
         r.update(p50_ms=float(np.median(ms)), p99_ms=float(np.percentile(ms, 99)), min_ms=float(ms.min()),
                  calls=len(ms))
-        print(name, {k: v for k, v in r.items() if k != "ms"}, flush=True)
+        print(name, {k: v for k, v in r.items() if k not in ("ms", "entry")}, flush=True)
     ex = out["exact TAM"]["p50_ms"]
     speed = {name: ex / out[name]["p50_ms"] for name in ("TAMN", "TAMN (plain)")}
     print("exact TAM p50 / TAMN p50:", speed, flush=True)
