@@ -7,10 +7,11 @@ Compile time is reported apart from run time; every timing blocks on the outputs
 selection (Eq. 4) with each scorer.
 
 --latency N: one episode's 1,024-pose call, N timed calls each of TAMN as shipped (``make_tamn_scorer``'s folded
-first layer), TAMN in its plain form (``fold_input=False``: transform, encode, the network), exact TAM and a call with
-no work on the same input (``T[..., 0, 0]``: what a dispatch and its sync cost), in alternating rounds (--rounds),
-with p50, p99 and min; each with the number of instructions in its compiled entry computation (roughly its kernel
-launches on a GPU).
+first layer), TAMN in its plain form (``fold_input=False``: transform, encode, the network), exact TAM (N / 20) and a
+call with no work on the same input (``T[..., 0, 0]``: what a dispatch and its wait cost), in alternating rounds
+(--rounds), with p50, p99, min and the dispatch's p50; each with the instructions of its compiled entry computation
+(roughly its kernel launches on a GPU). And each scorer chained 16 times (exact TAM twice) in one program: a call's
+cost inside a program, as in the controller's tick, without the dispatch and the wait.
 """
 
 from __future__ import annotations
@@ -109,9 +110,25 @@ def entry_instructions(compiled) -> list[str]:
             if " = " in line and not any(k in line for k in idle)]
 
 
+def chained(f, k: int):
+    """k calls of scorer f in one program, each call's poses depending on the last call's scores (1e-12 times a
+    score added to every entry, below float32's resolution for all but the zeros, so the scores are unchanged but
+    XLA can neither merge the calls' matmuls nor run them at once): (its time - one call's) / (k - 1) is a call's
+    cost inside a program, with the link's one elementwise add counted against the scorer."""
+    def g(T):
+        y = f(T)
+        for _ in range(k - 1):
+            y = f(T + 1e-12 * y[..., :1, None])
+        return y
+
+    return g
+
+
 def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
     """One episode's call of each form, `calls` times a round, the forms in turn for `rounds` rounds, one compile
-    each; every call blocked on its output."""
+    each; every call blocked on its output, its dispatch (the call's return, before the block) timed as well.
+    Also each scorer chained in one program (``chained``), for a call's cost inside a program such as the
+    controller's tick, where the dispatch and the wait are paid once for the whole program."""
     import time
 
     import jax
@@ -120,8 +137,11 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
     from dbpf_jax import tam, tamn
 
     T = tamn.sample_poses(jax.random.PRNGKey(1), n, model.workspace)
-    forms = {"TAMN": tamn.make_tamn_scorer(model), "TAMN (plain)": tamn.make_tamn_scorer(model, fold_input=False),
-             "exact TAM": tam.make_exact_scorer(panda), "no work": lambda T: T[..., 0, 0]}
+    scorers = {"TAMN": tamn.make_tamn_scorer(model), "TAMN (plain)": tamn.make_tamn_scorer(model, fold_input=False),
+               "exact TAM": tam.make_exact_scorer(panda)}
+    chain = {"TAMN": 16, "TAMN (plain)": 16, "exact TAM": 2}
+    forms = dict(scorers, **{f"{k} x{chain[k]}": chained(f, chain[k]) for k, f in scorers.items()})
+    forms["no work"] = lambda T: T[..., 0, 0]
     jitted, out = {}, {}
     for name, f in forms.items():
         t0 = time.perf_counter()
@@ -129,24 +149,31 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
         jax.block_until_ready(compiled(T))
         jitted[name] = compiled
         ops = entry_instructions(compiled)
-        out[name] = {"compile_s": time.perf_counter() - t0, "instructions": len(ops), "ms": [],
+        out[name] = {"compile_s": time.perf_counter() - t0, "instructions": len(ops), "ms": [], "dispatch_ms": [],
                      "entry": ops if len(ops) <= 40 else ops[:40] + ["..."]}
     for _ in range(rounds):
         for name, f in jitted.items():
-            k = max(calls // 20, 3) if name == "exact TAM" else calls  # ~10 ms a call on a GPU, seconds on a CPU
+            k = max(calls // 20, 3) if name.startswith("exact TAM") else calls  # ~10 ms a call on a GPU
             for _ in range(k):
                 t0 = time.perf_counter()
-                jax.block_until_ready(f(T))
+                y = f(T)
+                t1 = time.perf_counter()
+                jax.block_until_ready(y)
                 out[name]["ms"].append((time.perf_counter() - t0) * 1e3)
+                out[name]["dispatch_ms"].append((t1 - t0) * 1e3)
     for name, r in out.items():
         ms = np.asarray(r["ms"])
         r.update(p50_ms=float(np.median(ms)), p99_ms=float(np.percentile(ms, 99)), min_ms=float(ms.min()),
-                 calls=len(ms))
-        print(name, {k: v for k, v in r.items() if k not in ("ms", "entry")}, flush=True)
-    ex = out["exact TAM"]["p50_ms"]
-    speed = {name: ex / out[name]["p50_ms"] for name in ("TAMN", "TAMN (plain)")}
-    print("exact TAM p50 / TAMN p50:", speed, flush=True)
-    return {"candidates": n, "rounds": rounds, "forms": out, "speedup_p50": speed}
+                 dispatch_p50_ms=float(np.median(r["dispatch_ms"])), calls=len(ms))
+        print(name, {k: v for k, v in r.items() if k not in ("ms", "dispatch_ms", "entry")}, flush=True)
+    in_program = {k: (out[f"{k} x{chain[k]}"]["p50_ms"] - out[k]["p50_ms"]) / (chain[k] - 1) for k in scorers}
+    ex, ex_in = out["exact TAM"]["p50_ms"], in_program["exact TAM"]
+    speed = {k: ex / out[k]["p50_ms"] for k in ("TAMN", "TAMN (plain)")}
+    speed_in = {k: ex_in / in_program[k] for k in ("TAMN", "TAMN (plain)")}
+    print("a call's cost inside a program (ms):", in_program, flush=True)
+    print("exact TAM / TAMN, a call's p50:", speed, "inside a program:", speed_in, flush=True)
+    return {"candidates": n, "rounds": rounds, "forms": out, "chain": chain, "in_program_ms": in_program,
+            "speedup_p50": speed, "speedup_in_program": speed_in}
 
 
 if __name__ == "__main__":
