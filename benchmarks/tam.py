@@ -11,7 +11,8 @@ first layer), TAMN in its plain form (``fold_input=False``: transform, encode, t
 call with no work on the same input (``T[..., 0, 0]``: what a dispatch and its wait cost), in alternating rounds
 (--rounds), with p50, p99, min and the dispatch's p50; each with the instructions of its compiled entry computation
 (roughly its kernel launches on a GPU). And each scorer chained 16 times (exact TAM twice) in one program: a call's
-cost inside a program, as in the controller's tick, without the dispatch and the wait.
+cost inside a program, as in the controller's tick, without the dispatch and the wait. On a GPU also TAMN
+compiled with XLA's options for cuBLASLt matmuls in place of Triton's (bias and GELU then in the matmul's epilogue).
 """
 
 from __future__ import annotations
@@ -141,11 +142,16 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
                "exact TAM": tam.make_exact_scorer(panda)}
     chain = {"TAMN": 16, "TAMN (plain)": 16, "exact TAM": 2}
     forms = dict(scorers, **{f"{k} x{chain[k]}": chained(f, chain[k]) for k, f in scorers.items()})
+    options = {}  # per-form XLA options (this program's only, not the process's)
+    if jax.default_backend() == "gpu":  # the matmuls as cuBLASLt calls with bias and GELU in their epilogues
+        lt = {"xla_gpu_enable_cublaslt": True, "xla_gpu_enable_triton_gemm": False}
+        forms["TAMN (cuBLASLt)"], forms["TAMN (cuBLASLt) x16"] = scorers["TAMN"], chained(scorers["TAMN"], 16)
+        options = {"TAMN (cuBLASLt)": lt, "TAMN (cuBLASLt) x16": lt}
     forms["no work"] = lambda T: T[..., 0, 0]
     jitted, out = {}, {}
     for name, f in forms.items():
         t0 = time.perf_counter()
-        compiled = jax.jit(f).lower(T).compile()
+        compiled = jax.jit(f).lower(T).compile(compiler_options=options.get(name))
         jax.block_until_ready(compiled(T))
         jitted[name] = compiled
         ops = entry_instructions(compiled)
@@ -166,10 +172,12 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
         r.update(p50_ms=float(np.median(ms)), p99_ms=float(np.percentile(ms, 99)), min_ms=float(ms.min()),
                  dispatch_p50_ms=float(np.median(r["dispatch_ms"])), calls=len(ms))
         print(name, {k: v for k, v in r.items() if k not in ("ms", "dispatch_ms", "entry")}, flush=True)
-    in_program = {k: (out[f"{k} x{chain[k]}"]["p50_ms"] - out[k]["p50_ms"]) / (chain[k] - 1) for k in scorers}
+    chain.update({k: 16 for k in options if not k.endswith("x16")})
+    in_program = {k: (out[f"{k} x{chain[k]}"]["p50_ms"] - out[k]["p50_ms"]) / (chain[k] - 1) for k in chain}
     ex, ex_in = out["exact TAM"]["p50_ms"], in_program["exact TAM"]
-    speed = {k: ex / out[k]["p50_ms"] for k in ("TAMN", "TAMN (plain)")}
-    speed_in = {k: ex_in / in_program[k] for k in ("TAMN", "TAMN (plain)")}
+    nets = [k for k in chain if k.startswith("TAMN")]
+    speed = {k: ex / out[k]["p50_ms"] for k in nets}
+    speed_in = {k: ex_in / in_program[k] for k in nets}
     print("a call's cost inside a program (ms):", in_program, flush=True)
     print("exact TAM / TAMN, a call's p50:", speed, "inside a program:", speed_in, flush=True)
     return {"candidates": n, "rounds": rounds, "forms": out, "chain": chain, "in_program_ms": in_program,
