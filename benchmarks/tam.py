@@ -11,7 +11,8 @@ first layer), TAMN in its plain form (``fold_input=False``: transform, encode, t
 call with no work on the same input (``T[..., 0, 0]``: what a dispatch and its wait cost), in alternating rounds
 (--rounds), with p50, p99, min and the dispatch's p50; each with the instructions of its compiled entry computation
 (roughly its kernel launches on a GPU). And each scorer chained 16 times (exact TAM twice) in one program: a call's
-cost inside a program, as in the controller's tick, without the dispatch and the wait. On a GPU also TAMN
+cost inside a program, as in the controller's tick, without the dispatch and the wait. And the whole selection
+(Eq. 4) with each scorer. On a GPU also TAMN
 compiled with XLA's options for cuBLASLt matmuls in place of Triton's (bias and GELU then in the matmul's epilogue).
 """
 
@@ -125,6 +126,24 @@ def chained(f, k: int):
     return g
 
 
+def selection(scorer):
+    """The whole selection (Eq. 4) of one episode as a function of its candidate poses T (n, 4, 4), as main()'s
+    rows make it: candidates at the poses' positions along their approach axes, the first pose the tool's."""
+    import jax.numpy as jnp
+
+    from dbpf_jax.poses import Candidates
+    from dbpf_jax.select import SelectConfig, select_pose
+
+    prm = SelectConfig().params()
+
+    def g(T):
+        n = T.shape[0]
+        c = Candidates(position=T[:, :3, 3], normal=-T[:, :3, 2], score=jnp.full((n,), 0.5), valid=jnp.ones((n,), bool))
+        return select_pose(prm, scorer, c, T[0], T[0], True, jnp.array([0.08, 0, 0]), 0.05).index
+
+    return g
+
+
 def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
     """One episode's call of each form, `calls` times a round, the forms in turn for `rounds` rounds, one compile
     each; every call blocked on its output, its dispatch (the call's return, before the block) timed as well.
@@ -142,6 +161,7 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
                "exact TAM": tam.make_exact_scorer(panda)}
     chain = {"TAMN": 16, "TAMN (plain)": 16, "exact TAM": 2}
     forms = dict(scorers, **{f"{k} x{chain[k]}": chained(f, chain[k]) for k, f in scorers.items()})
+    forms.update({f"select: {k}": selection(f) for k, f in scorers.items()})  # the whole selection, Eq. 4
     options = {}  # per-form XLA options (this program's only, not the process's)
     if jax.default_backend() == "gpu":  # the matmuls as cuBLASLt calls with bias and GELU in their epilogues
         lt = {"xla_gpu_enable_cublaslt": True, "xla_gpu_enable_triton_gemm": False}
@@ -159,7 +179,7 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
                      "entry": ops if len(ops) <= 40 else ops[:40] + ["..."]}
     for _ in range(rounds):
         for name, f in jitted.items():
-            k = max(calls // 20, 3) if name.startswith("exact TAM") else calls  # ~10 ms a call on a GPU
+            k = max(calls // 20, 3) if "exact TAM" in name else calls  # ~10 ms a call on a GPU
             for _ in range(k):
                 t0 = time.perf_counter()
                 y = f(T)
