@@ -381,14 +381,14 @@ def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None, fo
     """A scorer for ``dbpf_jax.select``: tool poses T_world_tool (B, 4, 4) -> TAM scores (B, 128) in [-1, 1]
     from the network; poses outside the training workspace score -1.
 
-    ``fold_input`` (default): the base transform and ``encode``'s scaling, both linear in the pose's last two
-    columns (approach axis and position, with the homogeneous row's 0 and 1), are folded (in float64, once) into the
-    first layer's weights, so the first layer is one (B, 8) x (8, width) matmul of those columns plus the
-    shoulder-distance term; only that distance and the workspace mask are computed per pose, elementwise. The
-    rotation's first two columns are never read, so a caller that builds poses only for scoring (selection) need
-    not compute them. The plain form (``fold_input=False``: transform, ``encode``, the network as
+    ``fold_input`` (default): the base transform and ``encode``'s scaling, both linear in the pose's entries, are
+    folded (in float64, once) into the first layer's weights, so the first layer is one (B, 16) x (16, width)
+    matmul of the flattened poses plus the shoulder-distance term; only that distance and the workspace mask are
+    computed per pose, elementwise. The plain form (``fold_input=False``: transform, ``encode``, the network as
     trained) computes the same function; XLA splits its concatenated encoding into one matmul per piece, so the
-    plain form launches more kernels, which is what a one-episode call on a GPU pays for (benchmarks/tam.py)."""
+    plain form launches more kernels, which is what a one-episode call on a GPU pays for (benchmarks/tam.py: on
+    an H100, 8 instructions against 14, a call 0.040-0.042 ms inside a program against 0.052-0.054). All 16
+    entries, not only the two columns used: the slice of those was one more kernel there, not fused into the matmul."""
     net = TAMN(model.width, model.depth)
     T_bw = np.eye(4) if T_world_base is None else np.linalg.inv(np.asarray(T_world_base, np.float64))
     params, ws = model.params, model.workspace
@@ -402,17 +402,16 @@ def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None, fo
 
         return plain
 
-    # encode(T_bw @ T)[:9] = x @ L + c with x = T[:, 2:].reshape(8): p_base = T_bw @ T[:, 3], z_base = T_bw @
-    # T[:, 2] (T[3, 2:] = 0, 1), so x[2j] = T[j, 2] and x[2j + 1] = T[j, 3]
+    # encode(T_bw @ T)[:9] = flat(T) @ L + c: p_base = T_bw @ T[:, 3], z_base = T_bw @ T[:, 2] (T[3, 2:] = 0, 1)
     lo, hi = (np.asarray(b, np.float64) for b in ws.bounds())
     mid, half = (lo + hi) / 2, (hi - lo) / 2
-    P, Z = np.zeros((8, 3)), np.zeros((8, 3))
+    P, Z = np.zeros((16, 3)), np.zeros((16, 3))
     for j in range(4):
-        P[2 * j + 1], Z[2 * j] = T_bw[:3, j], T_bw[:3, j]
-    L = np.concatenate([P / half, Z, (P - FLANGE_BACK * Z) / half], axis=1)  # (8, 9)
+        P[4 * j + 3], Z[4 * j + 2] = T_bw[:3, j], T_bw[:3, j]
+    L = np.concatenate([P / half, Z, (P - FLANGE_BACK * Z) / half], axis=1)  # (16, 9)
     c = np.concatenate([-mid / half, np.zeros(3), -mid / half])
     W0, b0 = (np.asarray(params["Dense_0"][k], np.float64) for k in ("kernel", "bias"))  # (10, width), (width,)
-    W8 = jnp.asarray(L @ W0[:9], jnp.float32)
+    W16 = jnp.asarray(L @ W0[:9], jnp.float32)
     w_r = jnp.asarray(W0[9] / 0.3, jnp.float32)  # the distance input (r - 0.7) / 0.3
     b = jnp.asarray(b0 + c @ W0[:9] - 0.7 / 0.3 * W0[9], jnp.float32)
     R, t = jnp.asarray(T_bw[:3, :3], jnp.float32), jnp.asarray(T_bw[:3, 3], jnp.float32)
@@ -428,7 +427,7 @@ def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None, fo
         d = p - FLANGE_BACK * z - shoulder
         r = jnp.sqrt(d[..., 0:1] ** 2 + d[..., 1:2] ** 2 + d[..., 2:3] ** 2)
         ok = jnp.all((p >= lo_m) & (p <= hi_m), axis=-1) & (-z[..., 2] >= cos_max)  # = in_workspace
-        x = nn.gelu(T_world_tool[..., 2:].reshape(*T_world_tool.shape[:-2], 8) @ W8 + r * w_r + b)
+        x = nn.gelu(T_world_tool.reshape(*T_world_tool.shape[:-2], 16) @ W16 + r * w_r + b)
         for layer in rest[:-1]:
             x = nn.gelu(x @ layer["kernel"] + layer["bias"])
         y = jnp.clip(x @ rest[-1]["kernel"] + rest[-1]["bias"], -1.0, 1.0)
