@@ -516,7 +516,10 @@ PY
       #   yes, both, on an H200 with DET_MAX_RECORDS=256, 2026-12-25: 354 s with 110 s of the mode's Warp compile
       #   left after a cut call had done 469 s of it)
       # loop: closed_loop.py --full at DET_BATCH episodes (default 1024), DET_TICKS ticks (default 50, one timed
-      #   chunk), without and with the mode, a process each (closed_loop_{off,on}.json): what the mode costs.
+      #   chunk), without and with the mode, a process each (closed_loop_{off,on}.json): what the mode costs
+      #   (H100 2026-12-25, DET_MAX_RECORDS=256: 33x slower at 64 episodes, 18.5x at 256, 17-19 s a chunk either
+      #   way; 207-232 s a call once a call of its own, the batching part cut at 585 s, had compiled the mode's
+      #   Warp modules, with .warpcache carried for the process without it)
       # Warp compiles its kernels again for the mode (a .warpcache made without it does not hold them)
       mkdir -p "$OUT/determinism" && touch "$OUT/determinism/determinism.log"
       mode=${DETERMINISTIC:-run_to_run}
