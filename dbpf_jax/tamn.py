@@ -82,6 +82,8 @@ def sample_poses(key: jax.Array, n: int, ws: Workspace = Workspace()) -> jax.Arr
 # axis by flange + tool length, 0.107 + 0.12 m) and its distance from the shoulder (joint 2, 0.333 m above link0).
 FLANGE_BACK = 0.227
 SHOULDER = (0.0, 0.0, 0.333)
+REACH_MID, REACH_HALF = 0.7, 0.3  # the shoulder distance's scaling: 0.4-1.0 m -> -1..1
+WORKSPACE_MARGIN = 1e-3  # in_workspace's tolerance (m, and on the tilt's cosine)
 N_INPUTS = 10
 
 
@@ -93,10 +95,10 @@ def encode(T_base_tool: jax.Array, ws: Workspace = Workspace()) -> jax.Array:
     p, z = T_base_tool[..., :3, 3], T_base_tool[..., :3, 2]
     w = p - FLANGE_BACK * z
     r = jnp.linalg.norm(w - jnp.asarray(SHOULDER), axis=-1, keepdims=True)
-    return jnp.concatenate([(p - mid) / half, z, (w - mid) / half, (r - 0.7) / 0.3], axis=-1)
+    return jnp.concatenate([(p - mid) / half, z, (w - mid) / half, (r - REACH_MID) / REACH_HALF], axis=-1)
 
 
-def in_workspace(T_base_tool: jax.Array, ws: Workspace = Workspace(), margin: float = 1e-3) -> jax.Array:
+def in_workspace(T_base_tool: jax.Array, ws: Workspace = Workspace(), margin: float = WORKSPACE_MARGIN) -> jax.Array:
     """(...,) bool: pose inside the box (plus margin) with an approach axis inside the cone."""
     lo, hi = ws.bounds()
     p = T_base_tool[..., :3, 3]
@@ -412,18 +414,19 @@ def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None, fo
     c = np.concatenate([-mid / half, np.zeros(3), -mid / half])
     W0, b0 = (np.asarray(params["Dense_0"][k], np.float64) for k in ("kernel", "bias"))  # (10, width), (width,)
     W16 = jnp.asarray(L @ W0[:9], jnp.float32)
-    w_r = jnp.asarray(W0[9] / 0.3, jnp.float32)  # the distance input (r - 0.7) / 0.3
-    b = jnp.asarray(b0 + c @ W0[:9] - 0.7 / 0.3 * W0[9], jnp.float32)
+    w_r = jnp.asarray(W0[9] / REACH_HALF, jnp.float32)  # the distance input (r - REACH_MID) / REACH_HALF
+    b = jnp.asarray(b0 + c @ W0[:9] - REACH_MID / REACH_HALF * W0[9], jnp.float32)
     R, t = jnp.asarray(T_bw[:3, :3], jnp.float32), jnp.asarray(T_bw[:3, 3], jnp.float32)
-    cos_max = math.cos(math.radians(ws.max_tilt_deg)) - 1e-3
-    lo_m, hi_m = jnp.asarray(lo - 1e-3, jnp.float32), jnp.asarray(hi + 1e-3, jnp.float32)
+    cos_max = math.cos(math.radians(ws.max_tilt_deg)) - WORKSPACE_MARGIN
+    lo_m, hi_m = (jnp.asarray(v, jnp.float32) for v in (lo - WORKSPACE_MARGIN, hi + WORKSPACE_MARGIN))
     shoulder = jnp.asarray(SHOULDER, jnp.float32)
     rest = [params[f"Dense_{i}"] for i in range(1, model.depth + 1)]
 
     def scorer(T_world_tool: jax.Array) -> jax.Array:
-        # the base-frame position and approach axis as sums of products (a 3 x 3 product is not worth a kernel)
-        col = lambda k: sum(R[:, j] * T_world_tool[..., j, k, None] for j in range(3))  # noqa: E731
-        p, z = col(3) + t, col(2)
+        def column(k):  # R @ T_world_tool[:3, k] as a sum of products (a 3 x 3 product is not worth a kernel)
+            return sum(R[:, j] * T_world_tool[..., j, k, None] for j in range(3))
+
+        p, z = column(3) + t, column(2)  # the base-frame position and approach axis
         d = p - FLANGE_BACK * z - shoulder
         r = jnp.sqrt(d[..., 0:1] ** 2 + d[..., 1:2] ** 2 + d[..., 2:3] ** 2)
         ok = jnp.all((p >= lo_m) & (p <= hi_m), axis=-1) & (-z[..., 2] >= cos_max)  # = in_workspace
