@@ -12,8 +12,8 @@ call with no work on the same input (``T[..., 0, 0]``: what a dispatch and its w
 (--rounds), with p50, p99, min and the dispatch's p50; each with the instructions of its compiled entry computation
 (roughly its kernel launches on a GPU). And each scorer chained 16 times (exact TAM twice) in one program: a call's
 cost inside a program, as in the controller's tick, without the dispatch and the wait. And the whole selection
-(Eq. 4) with each scorer. On a GPU also TAMN
-compiled with XLA's options for cuBLASLt matmuls in place of Triton's (bias and GELU then in the matmul's epilogue).
+(Eq. 4) with each scorer. On a GPU also TAMN compiled with XLA's options for cuBLASLt matmuls in place of Triton's
+(bias and GELU then in the matmul's epilogue).
 """
 
 from __future__ import annotations
@@ -47,12 +47,9 @@ def main(argv=None) -> int:
         ap.error(f"--latency must be >= 0 and --rounds >= 1, got {args.latency} and {args.rounds}")
 
     import jax
-    import jax.numpy as jnp
 
     from dbpf_jax import tam, tamn
-    from dbpf_jax.poses import Candidates
     from dbpf_jax.robot import load_panda
-    from dbpf_jax.select import SelectConfig, select_pose
 
     panda = load_panda()
     model = tamn.load_tamn(args.weights)
@@ -71,16 +68,10 @@ def main(argv=None) -> int:
                          "run_s": r, "poses_per_s": E * n / r})
             print(rows[-1], flush=True)
         # the whole selection (Eq. 4) per episode, with each scorer
-        c_ = Candidates(position=T[..., :3, 3], normal=-T[..., :3, 2], score=jnp.full((E, n), 0.5),
-                        valid=jnp.ones((E, n), bool))
-        T_t = T[:, 0]  # (E, 4, 4) current tool pose: the first candidate's pose
-        prm = SelectConfig().params()
         for name, scorer in (("TAMN", net), ("exact TAM", exact)):
             if name == "exact TAM" and E > 1 and not args.full:
                 continue  # the exact scores above already take most of a minute here
-            g = jax.jit(jax.vmap(lambda c, Tt, s=scorer: select_pose(prm, s, c, Tt, Tt, True, jnp.array([0.08, 0, 0]),
-                                                                     0.05).index))
-            c, r = timed(g, c_, T_t, repeats=1 if name == "exact TAM" else 20)
+            c, r = timed(jax.jit(jax.vmap(selection(scorer))), T, repeats=1 if name == "exact TAM" else 20)
             rows.append({"what": "select (Eq. 4)", "scorer": name, "episodes": E, "candidates": n,
                          "compile_s": c, "run_s": r})
             print(rows[-1], flush=True)
@@ -128,7 +119,7 @@ def chained(f, k: int):
 
 def selection(scorer):
     """The whole selection (Eq. 4) of one episode as a function of its candidate poses T (n, 4, 4), as main()'s
-    rows make it: candidates at the poses' positions along their approach axes, the first pose the tool's."""
+    rows time it: candidates at the poses' positions along their approach axes, the first pose the tool's."""
     import jax.numpy as jnp
 
     from dbpf_jax.poses import Candidates
@@ -160,18 +151,17 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
     scorers = {"TAMN": tamn.make_tamn_scorer(model), "TAMN (plain)": tamn.make_tamn_scorer(model, fold_input=False),
                "exact TAM": tam.make_exact_scorer(panda)}
     chain = {"TAMN": 16, "TAMN (plain)": 16, "exact TAM": 2}
-    forms = dict(scorers, **{f"{k} x{chain[k]}": chained(f, chain[k]) for k, f in scorers.items()})
-    forms.update({f"select: {k}": selection(f) for k, f in scorers.items()})  # the whole selection, Eq. 4
-    options = {}  # per-form XLA options (this program's only, not the process's)
+    selections = {f"select: {k}": selection(f) for k, f in scorers.items()}  # the whole selection, Eq. 4
+    options = {}  # a scorer's XLA options, for its forms' programs only (not the process's)
     if jax.default_backend() == "gpu":  # the matmuls as cuBLASLt calls with bias and GELU in their epilogues
-        lt = {"xla_gpu_enable_cublaslt": True, "xla_gpu_enable_triton_gemm": False}
-        forms["TAMN (cuBLASLt)"], forms["TAMN (cuBLASLt) x16"] = scorers["TAMN"], chained(scorers["TAMN"], 16)
-        options = {"TAMN (cuBLASLt)": lt, "TAMN (cuBLASLt) x16": lt}
+        scorers["TAMN (cuBLASLt)"], chain["TAMN (cuBLASLt)"] = scorers["TAMN"], 16
+        options["TAMN (cuBLASLt)"] = {"xla_gpu_enable_cublaslt": True, "xla_gpu_enable_triton_gemm": False}
+    forms = dict(scorers, **{f"{k} x{chain[k]}": chained(f, chain[k]) for k, f in scorers.items()}, **selections)
     forms["no work"] = lambda T: T[..., 0, 0]
     jitted, out = {}, {}
     for name, f in forms.items():
         t0 = time.perf_counter()
-        compiled = jax.jit(f).lower(T).compile(compiler_options=options.get(name))
+        compiled = jax.jit(f).lower(T).compile(compiler_options=options.get(name.split(" x")[0]))
         jax.block_until_ready(compiled(T))
         jitted[name] = compiled
         ops = entry_instructions(compiled)
@@ -192,7 +182,6 @@ def one_episode_latency(panda, model, n: int, calls: int, rounds: int) -> dict:
         r.update(p50_ms=float(np.median(ms)), p99_ms=float(np.percentile(ms, 99)), min_ms=float(ms.min()),
                  dispatch_p50_ms=float(np.median(r["dispatch_ms"])), calls=len(ms))
         print(name, {k: v for k, v in r.items() if k not in ("ms", "dispatch_ms", "entry")}, flush=True)
-    chain.update({k: 16 for k in options if not k.endswith("x16")})
     in_program = {k: (out[f"{k} x{chain[k]}"]["p50_ms"] - out[k]["p50_ms"]) / (chain[k] - 1) for k in chain}
     ex, ex_in = out["exact TAM"]["p50_ms"], in_program["exact TAM"]
     nets = [k for k in chain if k.startswith("TAMN")]

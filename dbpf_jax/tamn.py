@@ -100,11 +100,14 @@ def encode(T_base_tool: jax.Array, ws: Workspace = Workspace()) -> jax.Array:
 
 def in_workspace(T_base_tool: jax.Array, ws: Workspace = Workspace(), margin: float = WORKSPACE_MARGIN) -> jax.Array:
     """(...,) bool: pose inside the box (plus margin) with an approach axis inside the cone."""
+    return _inside(T_base_tool[..., :3, 3], T_base_tool[..., :3, 2], ws, margin)
+
+
+def _inside(p: jax.Array, z: jax.Array, ws: Workspace, margin: float = WORKSPACE_MARGIN) -> jax.Array:
+    """in_workspace of a base-frame position p (..., 3) and approach axis z (..., 3)."""
     lo, hi = ws.bounds()
-    p = T_base_tool[..., :3, 3]
     in_box = jnp.all((p >= lo - margin) & (p <= hi + margin), axis=-1)
-    cos_tilt = -T_base_tool[..., 2, 2]
-    return in_box & (cos_tilt >= math.cos(math.radians(ws.max_tilt_deg)) - margin)
+    return in_box & (-z[..., 2] >= math.cos(math.radians(ws.max_tilt_deg)) - margin)
 
 
 class TAMN(nn.Module):
@@ -391,11 +394,10 @@ def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None, fo
     plain form launches more kernels, which is what a one-episode call on a GPU pays for (benchmarks/tam.py: on
     an H100, 8 instructions against 14, a call 0.040-0.042 ms inside a program against 0.052-0.054). All 16
     entries, not only the two columns used: the slice of those was one more kernel there, not fused into the matmul."""
-    net = TAMN(model.width, model.depth)
     T_bw = np.eye(4) if T_world_base is None else np.linalg.inv(np.asarray(T_world_base, np.float64))
     params, ws = model.params, model.workspace
     if not fold_input:
-        T_base_world = jnp.asarray(T_bw, jnp.float32)
+        net, T_base_world = TAMN(model.width, model.depth), jnp.asarray(T_bw, jnp.float32)
 
         def plain(T_world_tool: jax.Array) -> jax.Array:
             T = jnp.einsum("ab,...bc->...ac", T_base_world, T_world_tool)
@@ -417,8 +419,6 @@ def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None, fo
     w_r = jnp.asarray(W0[9] / REACH_HALF, jnp.float32)  # the distance input (r - REACH_MID) / REACH_HALF
     b = jnp.asarray(b0 + c @ W0[:9] - REACH_MID / REACH_HALF * W0[9], jnp.float32)
     R, t = jnp.asarray(T_bw[:3, :3], jnp.float32), jnp.asarray(T_bw[:3, 3], jnp.float32)
-    cos_max = math.cos(math.radians(ws.max_tilt_deg)) - WORKSPACE_MARGIN
-    lo_m, hi_m = (jnp.asarray(v, jnp.float32) for v in (lo - WORKSPACE_MARGIN, hi + WORKSPACE_MARGIN))
     shoulder = jnp.asarray(SHOULDER, jnp.float32)
     rest = [params[f"Dense_{i}"] for i in range(1, model.depth + 1)]
 
@@ -429,7 +429,7 @@ def make_tamn_scorer(model: TamnModel, T_world_base: jax.Array | None = None, fo
         p, z = column(3) + t, column(2)  # the base-frame position and approach axis
         d = p - FLANGE_BACK * z - shoulder
         r = jnp.sqrt(d[..., 0:1] ** 2 + d[..., 1:2] ** 2 + d[..., 2:3] ** 2)
-        ok = jnp.all((p >= lo_m) & (p <= hi_m), axis=-1) & (-z[..., 2] >= cos_max)  # = in_workspace
+        ok = _inside(p, z, ws)
         x = nn.gelu(T_world_tool.reshape(*T_world_tool.shape[:-2], 16) @ W16 + r * w_r + b)
         for layer in rest[:-1]:
             x = nn.gelu(x @ layer["kernel"] + layer["bias"])
